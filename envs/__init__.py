@@ -1,0 +1,6 @@
+"""The two adversarial particle-world tasks of CPF-RGR as PettingZoo environments and SB3 VecEnvs."""
+
+from .tasks import TASKS, get_task, make_config
+from .vec_env import BACKENDS, NativeVecEnv, make_vec_env
+
+__all__ = ["BACKENDS", "TASKS", "NativeVecEnv", "get_task", "make_config", "make_vec_env"]

@@ -1,0 +1,47 @@
+"""Predator-prey: the learning predators eat scripted prey that flee by repulsion."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import PredatorPreyConfig
+from .core import BatchedTask
+from .physics import pairwise_offsets
+
+
+class PredatorPreyTask(BatchedTask):
+    """Batched predator-prey.
+
+    Prey policy: each alive prey steers along the sum of repulsions from the predators closer than
+    ``repulsion_range`` (weight falling linearly from ``repulsion_gain`` at contact to 0 at the range edge) and from
+    the walls closer than ``wall_range`` (weight falling linearly from ``wall_gain`` to 0), accelerating with
+    ``opponent_accel`` times that force (saturating at a force of norm 1), capped at ``opponent_max_speed``.
+    """
+
+    config: PredatorPreyConfig
+
+    def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        lim = 0.9 * cfg.arena_half_size
+        agents = rng.uniform(-lim, lim, (self.n_agents, 2))
+        prey = rng.uniform(-lim, lim, (self.n_opponents, 2))
+        # Resample crowded prey a bounded number of times; a crowded arena may leave a few close.
+        for _ in range(64):
+            dist = np.linalg.norm(prey[:, None] - agents[None], axis=-1).min(axis=1)
+            crowded = dist < cfg.spawn_clearance
+            if not crowded.any():
+                break
+            prey[crowded] = rng.uniform(-lim, lim, (int(crowded.sum()), 2))
+        return agents, prey
+
+    def _opponent_accel(self) -> np.ndarray:
+        cfg = self.config
+        offsets, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # predator -> prey, (E, N, M)
+        weight = cfg.repulsion_gain * np.clip(1.0 - dist / cfg.repulsion_range, 0.0, None)
+        away = (offsets * (weight / np.maximum(dist, 1e-9))[..., None]).sum(axis=1)  # (E, M, 2)
+        edge = cfg.arena_half_size
+        near_low = np.clip(1.0 - (self.opp_pos + edge) / cfg.wall_range, 0.0, None)
+        near_high = np.clip(1.0 - (edge - self.opp_pos) / cfg.wall_range, 0.0, None)
+        force = away + cfg.wall_gain * (near_low - near_high)
+        norm = np.sqrt(np.einsum("...i,...i->...", force, force))
+        return force * (cfg.opponent_accel / np.maximum(norm, 1.0))[..., None]

@@ -1,0 +1,194 @@
+"""SB3 vectorised environments over the tasks: the batched native backend and the canonical SuperSuit path.
+
+Both give one VecEnv row per agent, team-contiguous (``[env0: agent0..N-1, env1: ...]``), the same seeds
+(environment ``e`` gets ``seed + e``) and identical trajectories for the same actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
+
+from sb3_rgr import layout
+
+from .actions import N_ACTIONS, validate_actions
+from .parallel_env import AdversarialParallelEnv
+from .render import render_frame
+from .tasks import get_task, make_config
+
+BACKENDS = ("native", "supersuit")
+
+
+class NativeVecEnv(VecEnv):
+    """All environments of a task stepped by one batched call.
+
+    :param task: task name
+    :param n_envs: number of environments (games); the VecEnv has ``n_envs * n_agents`` rows
+    :param render_mode: ``None`` or ``"rgb_array"`` (``render()`` draws environment 0)
+    :param options: task options
+    """
+
+    def __init__(self, task: str, n_envs: int, render_mode: str | None = None, **options) -> None:
+        spec = get_task(task)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = make_config(task, **options)
+        self.task = spec.task_cls(self.config, n_envs)
+        self.n_envs, self.n_agents = self.task.n_envs, self.config.n_agents
+        obs_space = layout.make_space(self.n_agents, self.config.n_opponents)
+        self.render_mode = render_mode
+        super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))
+        self._actions: np.ndarray | None = None
+        self._game_seeds: list[int | None] = [None] * self.n_envs
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed environment ``e`` with ``seed + e`` at the next ``reset()``."""
+        if seed is None:
+            seed = int(np.random.default_rng().integers(np.iinfo(np.uint32).max))
+        self._game_seeds = [seed + e for e in range(self.n_envs)]
+        return self._game_seeds
+
+    def reset(self):
+        for e, s in enumerate(self._game_seeds):
+            if s is not None:
+                self.task.seed(e, s)
+        self._game_seeds = [None] * self.n_envs
+        self.task.reset(np.arange(self.n_envs))
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self.task.observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = validate_actions(actions, self.num_envs).reshape(self.n_envs, self.n_agents)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        out = self.task.step(self._actions)
+        self._actions = None
+        obs = self.task.observe()
+        N = self.n_agents
+        done = out["terminated"] | out["truncated"]
+        rows = zip(out["alive"].tolist(), out["captures"].tolist(), out["success"].tolist(), out["failure"].tolist())
+        infos = [
+            {"opponents_alive": a, "captures": c, "success": s, "failure": f}
+            for a, c, s, f in rows
+            for _ in range(N)
+        ]
+        ended = np.flatnonzero(done)
+        if ended.size:
+            for e in ended.tolist():
+                truncated = bool(out["truncated"][e])
+                success = bool(out["success"][e])
+                for r in range(e * N, (e + 1) * N):
+                    info = infos[r]
+                    info["terminal_observation"] = {k: v[r].copy() for k, v in obs.items()}
+                    info["TimeLimit.truncated"] = truncated
+                    info["is_success"] = success
+            self.task.reset(ended)
+            fresh = self.task.observe(ended)
+            rows_idx = (ended[:, None] * N + np.arange(N)).ravel()
+            for k, v in fresh.items():
+                obs[k][rows_idx] = v
+        return obs, np.repeat(out["reward"], N), np.repeat(done, N), infos
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return render_frame(self.task, 0)
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [render_frame(self.task, e) for e in range(self.n_envs)]
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
+
+
+def _supersuit_vec_env(task: str, n_envs: int, render_mode: str | None, **options) -> VecEnv:
+    """``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``, with SuperSuit's SB3 wrapper fixed."""
+    import supersuit as ss
+    from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
+
+    class _FixedSB3VecEnvWrapper(SB3VecEnvWrapper):
+        """SuperSuit's SB3 wrapper, fixed: seeds reach every copy, timeouts are flagged as truncations."""
+
+        def seed(self, seed: int | None = None) -> Sequence[int | None]:
+            # ConcatVecEnv has no seed(); it seeds copy i with seed + i inside reset(seed).
+            self._pending_seed = seed
+            return [None if seed is None else seed + e for e in range(n_envs)]
+
+        def reset(self, seed: int | None = None, options: dict | None = None):
+            seed = getattr(self, "_pending_seed", None) if seed is None else seed
+            self._pending_seed = None
+            observations, self.reset_infos = self.venv.reset(seed=seed, options=options)
+            return observations
+
+        def step_wait(self):
+            observations, rewards, terminations, truncations, infos = self.venv.step_wait()
+            dones = (terminations | truncations).astype(bool)
+            for i in np.flatnonzero(dones).tolist():
+                infos[i]["TimeLimit.truncated"] = bool(truncations[i] and not terminations[i])
+                infos[i]["is_success"] = bool(infos[i].get("success", False))
+            return observations, rewards, dones, infos
+
+    par = AdversarialParallelEnv(task, render_mode=render_mode, **options)
+    markov = ss.pettingzoo_env_to_vec_env_v1(par)
+    concat = ss.concat_vec_envs_v1(markov, n_envs, num_cpus=0, base_class="gymnasium")
+    return _FixedSB3VecEnvWrapper(concat)
+
+
+def make_vec_env(
+    task: str,
+    n_envs: int,
+    n_agents: int | None = None,
+    n_opponents: int | None = None,
+    seed: int | None = 0,
+    backend: str = "native",
+    render_mode: str | None = None,
+    monitor: bool = True,
+    **options,
+) -> VecEnv:
+    """The SB3 VecEnv of ``n_envs`` copies of ``task``, one row per agent, team-contiguous.
+
+    :param task: ``"predator-prey"`` or ``"defender-attacker"``
+    :param n_envs: number of environments (games)
+    :param n_agents: team size (task default when ``None``)
+    :param n_opponents: number of opponents (task default when ``None``)
+    :param seed: environment ``e`` is seeded with ``seed + e`` at the first reset (``None``: random seeds)
+    :param backend: ``"native"`` (one batched step for all environments) or ``"supersuit"`` (the canonical
+        PettingZoo -> SuperSuit path)
+    :param render_mode: ``None`` or ``"rgb_array"``
+    :param monitor: wrap in ``VecMonitor`` (episode return/length in ``infos[i]["episode"]``)
+    :param options: task options, see :mod:`envs.config`
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+        raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+    sizes = {"n_agents": n_agents, "n_opponents": n_opponents}
+    options.update({k: v for k, v in sizes.items() if v is not None})
+    if backend == "native":
+        venv: VecEnv = NativeVecEnv(task, int(n_envs), render_mode=render_mode, **options)
+    else:
+        venv = _supersuit_vec_env(task, int(n_envs), render_mode, **options)
+    venv.seed(seed)
+    return VecMonitor(venv) if monitor else venv

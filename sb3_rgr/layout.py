@@ -1,0 +1,97 @@
+"""The entity observation layout shared by the environments and the policy.
+
+Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
+
+``self``            ``(F_s,)``       the agent's own state; ``self[:2]`` is its position in the world
+                                     frame (any fixed origin), ``self[2:4]`` its velocity.
+``allies``          ``(N - 1, F_e)`` the teammates, ``[:, :2]`` positions relative to the agent.
+``allies_mask``     ``(N - 1,)``     1.0 for a present teammate, 0.0 for an absent (padded) one.
+``opponents``       ``(M, F_e)``     the opponents, ``[:, :2]`` positions relative to the agent.
+``opponents_mask``  ``(M,)``         1.0 for an alive opponent; dead ones are masked, their rows zero.
+``team``            ``(2,)``         ``(episode key, step)``: identical for every member of one team at
+                                     one step and (with overwhelming probability) different otherwise,
+                                     so a policy can prove that a minibatch row group is one team.
+
+The team size ``N`` is ``allies.shape[0] + 1`` and the number of opponents ``M`` is
+``opponents.shape[0]``; the weights of a policy never depend on either.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+SELF = "self"
+ALLIES = "allies"
+ALLIES_MASK = "allies_mask"
+OPPONENTS = "opponents"
+OPPONENTS_MASK = "opponents_mask"
+TEAM = "team"
+KEYS = (SELF, ALLIES, ALLIES_MASK, OPPONENTS, OPPONENTS_MASK, TEAM)
+
+# Episode keys are integers below 2**24 so that float32 stores them exactly.
+TEAM_KEY_RANGE = 2**24
+
+
+def make_space(n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = 4) -> spaces.Dict:
+    """Build the observation space of one agent.
+
+    :param n_agents: team size ``N`` (>= 1)
+    :param n_opponents: number of opponent slots ``M`` (>= 1)
+    :param self_dim: features of the agent's own state (>= 2, position first)
+    :param entity_dim: features of a teammate or opponent row (>= 2, relative position first)
+    """
+    inf = np.float32(np.inf)
+    return spaces.Dict(
+        {
+            SELF: spaces.Box(-inf, inf, (self_dim,), np.float32),
+            ALLIES: spaces.Box(-inf, inf, (n_agents - 1, entity_dim), np.float32),
+            ALLIES_MASK: spaces.Box(0.0, 1.0, (n_agents - 1,), np.float32),
+            OPPONENTS: spaces.Box(-inf, inf, (n_opponents, entity_dim), np.float32),
+            OPPONENTS_MASK: spaces.Box(0.0, 1.0, (n_opponents,), np.float32),
+            TEAM: spaces.Box(0.0, inf, (2,), np.float32),
+        }
+    )
+
+
+def check_space(space: spaces.Space) -> tuple[int, int]:
+    """Validate that ``space`` follows the layout; return ``(team size N, opponent slots M)``."""
+    if not isinstance(space, spaces.Dict):
+        raise ValueError(f"expected a Dict observation space with keys {KEYS}, got {space!r}")
+    missing = [k for k in KEYS if k not in space.spaces]
+    if missing:
+        raise ValueError(f"observation space lacks the entity-layout keys {missing} (has {list(space.spaces)})")
+    allies, opponents = space[ALLIES].shape, space[OPPONENTS].shape
+    if len(allies) != 2 or len(opponents) != 2 or allies[1] != opponents[1]:
+        raise ValueError(f"allies {allies} and opponents {opponents} must be (rows, F_e) tables with equal F_e")
+    if space[SELF].shape[0] < 2 or opponents[1] < 2:
+        raise ValueError("self and entity rows need at least a 2-D position")
+    return allies[0] + 1, opponents[0]
+
+
+def team_size(space: spaces.Space) -> int:
+    """Team size ``N`` declared by an observation space of the layout."""
+    return check_space(space)[0]
+
+
+def prediction_targets(obs: dict, next_obs: dict) -> tuple:
+    """Targets of the opponent state prediction.
+
+    The target of opponent ``j`` for agent ``i`` is its position at ``t + 1`` expressed in agent ``i``'s
+    frame at ``t``: ``next.opponents[j, :2] + next.self[:2] - self[:2]``. It exists only when ``j`` is
+    alive at both ``t`` and ``t + 1``. Works on numpy arrays and torch tensors alike.
+
+    :param obs: observations at ``t``, ``self`` of shape ``(B, F_s)``, ``opponents`` ``(B, M, F_e)``
+    :param next_obs: observations at ``t + 1`` of the same rows (terminal observations where done)
+    :return: ``(targets (B, M, 2), mask (B, M))``
+    """
+    shift = next_obs[SELF][:, None, :2] - obs[SELF][:, None, :2]
+    targets = next_obs[OPPONENTS][..., :2] + shift
+    mask = obs[OPPONENTS_MASK] * next_obs[OPPONENTS_MASK]
+    return targets, mask
+
+
+def as_tensor_dict(obs: dict, device: th.device | str = "cpu") -> dict[str, th.Tensor]:
+    """Numpy observation dict to float tensors on ``device``."""
+    return {k: th.as_tensor(v, device=device) for k, v in obs.items()}

@@ -1,0 +1,267 @@
+"""The building blocks of the CPF-RGR features extractor, one job per module.
+
+Every module works on batched tensors and masks; there is no Python loop over agents or opponents.
+Shapes use ``R`` for agent rows (one row per agent and time step), ``B`` for teams, ``N`` for the team
+size, ``M`` for opponent slots, ``F_s`` / ``F_e`` for the self / entity features and ``d`` for the
+hidden size. Masks are float or bool tensors with 1 / True for a present entity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+
+def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tensor:
+    """Softmax of ``scores`` over ``dim`` restricted to ``mask``.
+
+    Masked entries get weight exactly 0, and a slice with no valid entry gets all-zero weights
+    (instead of the NaN of a softmax over only ``-inf``), so a team whose opponents are all dead
+    aggregates to zero and stays finite in the forward and the backward pass.
+
+    :param scores: attention logits
+    :param mask: same shape as ``scores`` (or broadcastable), nonzero where the entry is valid
+    :param dim: dimension to normalise over
+    """
+    mask = mask.bool()
+    scores = scores.masked_fill(~mask, th.finfo(scores.dtype).min)
+    return th.softmax(scores, dim=dim) * mask
+
+
+def self_as_entity(self_obs: th.Tensor, entity_dim: int) -> th.Tensor:
+    """The agent's own state as an entity row of its own frame: zero relative position, then its
+    remaining state features (velocity first), zero-padded or cut to ``entity_dim``.
+
+    :param self_obs: ``(R, F_s)``
+    :return: ``(R, F_e)``
+    """
+    rest = self_obs[:, 2:entity_dim]
+    pad = entity_dim - 2 - rest.shape[1]
+    return F.pad(rest, (2, pad))
+
+
+def mlp(in_dim: int, out_dim: int) -> nn.Sequential:
+    """One fully connected layer with ReLU: the paper's "FC" encoders."""
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.ReLU())
+
+
+class AgentGraphReasoning(nn.Module):
+    """Agent relation graph (eq 3-5): agent ``i`` attends over its alive opponents.
+
+    ``h_i = f(s_i)``, ``h_opp,j = g(s_opp,j)``, ``e_ij = <h_i, h_opp,j> / sqrt(d)``, ``a_ij`` the softmax
+    of ``e_ij`` over the alive opponents, ``h^o_i = sum_j a_ij h_opp,j`` (zero when none is alive) and
+    the agent-level representation ``h^a_i = [h^o_i, h_i]``.
+
+    :param self_dim: ``F_s``
+    :param entity_dim: ``F_e``
+    :param hidden_dim: ``d``
+    """
+
+    def __init__(self, self_dim: int, entity_dim: int, hidden_dim: int):
+        super().__init__()
+        self.agent_encoder = mlp(self_dim, hidden_dim)
+        self.opponent_encoder = mlp(entity_dim, hidden_dim)
+        self.scale = 1.0 / math.sqrt(hidden_dim)
+
+    @property
+    def output_dim(self) -> int:
+        return 2 * self.agent_encoder[0].out_features
+
+    def forward(self, self_obs: th.Tensor, opponents: th.Tensor, opponents_mask: th.Tensor) -> th.Tensor:
+        """
+        :param self_obs: ``(R, F_s)``
+        :param opponents: ``(R, M, F_e)``
+        :param opponents_mask: ``(R, M)``
+        :return: ``h^a`` of shape ``(R, 2 d)``
+        """
+        h_self = self.agent_encoder(self_obs)
+        h_opp = self.opponent_encoder(opponents)
+        scores = th.einsum("rd,rmd->rm", h_self, h_opp) * self.scale
+        weights = masked_softmax(scores, opponents_mask)
+        h_o = th.einsum("rm,rmd->rd", weights, h_opp)
+        return th.cat([h_o, h_self], dim=-1)
+
+
+class OpponentGraphReasoning(nn.Module):
+    """Opponent relation graph (eq 6) in agent ``i``'s frame.
+
+    Directed edges point into every opponent ``j`` from the ``N`` agents (agent ``i`` itself and its
+    teammates) and from the alive opponents, ``j`` included (the GAT self-loop, so that ``j``'s own
+    state reaches its representation). Agents and opponents have separate encoders ``f_1``, ``f_2``;
+    the relation score is GAT's learnable linear map of the pair,
+    ``e_jk = LeakyReLU(a_t . z_j + a_s . z_k)``, normalised by a softmax over the present sources, and
+    ``h_opp,j = ReLU(sum_k a_jk W z_k)``. Rows of dead opponents are computed but are masked
+    everywhere downstream.
+
+    :param entity_dim: ``F_e``
+    :param hidden_dim: ``d``
+    :param negative_slope: slope of the LeakyReLU (GAT's 0.2)
+    """
+
+    def __init__(self, entity_dim: int, hidden_dim: int, negative_slope: float = 0.2):
+        super().__init__()
+        self.agent_encoder = mlp(entity_dim, hidden_dim)
+        self.opponent_encoder = mlp(entity_dim, hidden_dim)
+        self.message = nn.Linear(hidden_dim, hidden_dim, bias=False)
+        self.target_score = nn.Linear(hidden_dim, 1, bias=False)
+        self.source_score = nn.Linear(hidden_dim, 1, bias=False)
+        self.negative_slope = negative_slope
+
+    def forward(
+        self,
+        agents: th.Tensor,
+        agents_mask: th.Tensor,
+        opponents: th.Tensor,
+        opponents_mask: th.Tensor,
+    ) -> th.Tensor:
+        """
+        :param agents: ``(R, N, F_e)`` the team in agent ``i``'s frame (row 0 is agent ``i``)
+        :param agents_mask: ``(R, N)``
+        :param opponents: ``(R, M, F_e)``
+        :param opponents_mask: ``(R, M)``
+        :return: ``H^i_opp`` of shape ``(R, M, d)``
+        """
+        z_opp = self.opponent_encoder(opponents)
+        z_src = th.cat([self.agent_encoder(agents), z_opp], dim=1)
+        src_mask = th.cat([agents_mask, opponents_mask], dim=1)
+        # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M).
+        scores = self.target_score(z_opp) + self.source_score(z_src).transpose(1, 2)
+        scores = F.leaky_relu(scores, self.negative_slope)
+        weights = masked_softmax(scores, src_mask[:, None, :])
+        return th.relu(weights @ self.message(z_src))
+
+
+class StatePredictor(nn.Module):
+    """``f_p``: next position of every opponent in agent ``i``'s frame at ``t``.
+
+    It predicts a displacement that is added to the opponent's current relative position, so the
+    network only learns the motion. The output layer starts at zero, i.e. an untrained predictor says
+    "the opponent stays where it is", a sensible baseline that keeps early intrinsic rewards small.
+
+    :param hidden_dim: ``d``
+    :param pos_dim: dimension of a position (2)
+    """
+
+    def __init__(self, hidden_dim: int, pos_dim: int = 2):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, pos_dim))
+        self.pos_dim = pos_dim
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, h_opp: th.Tensor, opponents: th.Tensor) -> th.Tensor:
+        """
+        :param h_opp: ``(R, M, d)``
+        :param opponents: ``(R, M, F_e)``, relative position first
+        :return: ``(R, M, pos_dim)``
+        """
+        return opponents[..., : self.pos_dim] + self.net(h_opp)
+
+
+class OpponentLSTM(nn.Module):
+    """Opponent-level representation ``h^r_i``: an LSTM over the alive opponents' rows.
+
+    Alive rows are moved to the front in index order (a stable sort on the mask) and the whole batch
+    goes through one ``nn.LSTM`` call; since an LSTM is causal, the output at the last alive row is
+    exactly the encoding of the alive rows alone, whatever the padding behind it. It is zero when no
+    opponent is alive.
+
+    :param hidden_dim: ``d`` (input and state size)
+    """
+
+    def __init__(self, hidden_dim: int):
+        super().__init__()
+        self.lstm = nn.LSTM(hidden_dim, hidden_dim, batch_first=True)
+
+    def forward(self, h_opp: th.Tensor, opponents_mask: th.Tensor) -> th.Tensor:
+        """
+        :param h_opp: ``(R, M, d)``
+        :param opponents_mask: ``(R, M)``
+        :return: ``(R, d)``
+        """
+        alive = opponents_mask.bool()
+        order = th.argsort((~alive).to(th.int8), dim=1, stable=True)
+        packed = th.gather(h_opp, 1, order[..., None].expand_as(h_opp))
+        out, _ = self.lstm(packed)
+        n_alive = alive.sum(dim=1)
+        last = (n_alive - 1).clamp(min=0)
+        h_r = out[th.arange(out.shape[0], device=out.device), last]
+        return h_r * (n_alive > 0)[:, None]
+
+
+class TeamCommunication(nn.Module):
+    """Interaction module (eq 9): transformer attention among teammates, repeated ``n_hops`` times.
+
+    ``h^{l+1}_i = ReLU(sum_k softmax_k((W_Q h^l_i)(W_K h^l_k)^T / sqrt(d_k)) W_V h^l_k)`` over agent
+    ``i``'s neighbours, with ``h^0 = m``. The same ``W_Q, W_K, W_V`` serve every hop (eq 9 has one set;
+    the hops widen the receptive field). Heads split ``d`` and are concatenated.
+
+    :param hidden_dim: ``d``
+    :param n_heads: attention heads (must divide ``d``)
+    :param n_hops: ``K``
+    """
+
+    def __init__(self, hidden_dim: int, n_heads: int = 4, n_hops: int = 3):
+        super().__init__()
+        if hidden_dim % n_heads != 0:
+            raise ValueError(f"hidden_dim={hidden_dim} must be a multiple of n_heads={n_heads}")
+        if n_hops < 1:
+            raise ValueError(f"n_hops must be >= 1, got {n_hops}")
+        self.qkv = nn.Linear(hidden_dim, 3 * hidden_dim, bias=False)
+        self.n_heads = n_heads
+        self.n_hops = n_hops
+
+    def forward(self, m: th.Tensor, neighbours: th.Tensor) -> th.Tensor:
+        """
+        :param m: ``(B, N, d)`` the agents' fused representations
+        :param neighbours: ``(B, N, N)`` bool, ``[b, i, k]`` True when ``i`` hears ``k``; the diagonal
+            must be True so that every row has a neighbour
+        :return: ``h^c`` of shape ``(B, N, d)``
+        """
+        batch, n, dim = m.shape
+        h = m
+        mask = neighbours[:, None]
+        for _ in range(self.n_hops):
+            q, k, v = self.qkv(h).view(batch, n, 3, self.n_heads, dim // self.n_heads).permute(2, 0, 3, 1, 4)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            h = th.relu(out.transpose(1, 2).reshape(batch, n, dim))
+        return h
+
+
+def neighbour_matrix(
+    allies_mask: th.Tensor,
+    positions: th.Tensor | None = None,
+    comm_range: float | None = None,
+) -> th.Tensor:
+    """Who hears whom inside each team.
+
+    Agent ``i``'s ally rows list its teammates in agent-index order with ``i`` left out (the layout's
+    convention), so ally column ``c`` of agent ``i`` is agent ``c + (c >= i)``. An agent always hears
+    itself; it hears a teammate that is present and, when ``comm_range`` is set, no farther than it.
+
+    :param allies_mask: ``(B, N, N - 1)``
+    :param positions: ``(B, N, 2)`` world-frame positions (``self[:2]``), needed with ``comm_range``
+    :param comm_range: communication radius, ``None`` for unlimited
+    :return: ``(B, N, N)`` bool
+    """
+    batch, n = allies_mask.shape[:2]
+    eye = th.eye(n, dtype=th.bool, device=allies_mask.device)
+    padded = F.pad(allies_mask.bool(), (0, 1))
+    # column of teammate k in agent i's ally table; the diagonal points at the padding column
+    agent = th.arange(n, device=allies_mask.device)
+    column = agent[None, :] - (agent[None, :] > agent[:, None]).long()
+    column = th.where(eye, n - 1, column)
+    hears = th.gather(padded, 2, column.expand(batch, n, n))
+    if comm_range is not None:
+        dist = th.cdist(positions, positions)
+        hears = hears & (dist <= comm_range)
+    return hears | eye
