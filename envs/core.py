@@ -41,7 +41,11 @@ class BatchedTask:
         self.team_key = np.zeros(E, dtype=np.float32)
         self.rngs = [np.random.default_rng() for _ in range(E)]
         # For agent i, the indices of its teammates in a fixed order (i removed).
-        self._ally_idx = np.array([[j for j in range(N) if j != i] for i in range(N)], dtype=np.int64).reshape(N, N - 1)
+        ally_idx = np.array([[j for j in range(N) if j != i] for i in range(N)], dtype=np.int64).reshape(N, N - 1)
+        # Flat row indices of every agent's teammates in the (E * N, 4) table of agent states.
+        self._ally_rows = (np.arange(E)[:, None, None] * N + ally_idx[None]).ravel()
+        # Flat row indices of the opponents seen by every agent in the (E * M, 4) table of opponent states.
+        self._opp_rows = np.repeat(np.arange(E * M).reshape(E, 1, M), N, axis=1).ravel()
         self._catch_dist = config.agent_size + config.opponent_size
 
     def seed(self, env: int, seed: int | None) -> None:
@@ -80,7 +84,7 @@ class BatchedTask:
             max_speed=cfg.opponent_max_speed, wall=cfg.arena_half_size - cfg.opponent_size,
         )
 
-        _, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # (E, N, M)
+        _, _, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # (E, N, M)
         caught = (dist < self._catch_dist).any(axis=1) & self.alive
         self.alive &= ~caught
         self.opp_vel[caught] = 0.0
@@ -116,22 +120,27 @@ class BatchedTask:
 
         :return: the layout's keys, each ``(len(envs) * N, ...)`` float32
         """
-        pos, vel = self.agent_pos[envs], self.agent_vel[envs]
-        opp_pos, opp_vel, alive = self.opp_pos[envs], self.opp_vel[envs], self.alive[envs]
-        E, N, M = pos.shape[0], self.n_agents, self.n_opponents
-        own = np.concatenate([pos, vel], axis=-1)  # (E, N, 4)
-        allies = own[:, self._ally_idx] - np.concatenate([pos, np.zeros_like(pos)], axis=-1)[:, :, None]
-        alive_f = alive.astype(np.float32)
-        rel = opp_pos[:, None] - pos[:, :, None]  # (E, N, M, 2)
-        opponents = np.concatenate([rel, np.broadcast_to(opp_vel[:, None], rel.shape)], axis=-1)
-        opponents *= alive_f[:, None, :, None]
-        team = np.stack([self.team_key[envs], self.t[envs].astype(np.float32)], axis=-1)  # (E, 2)
+        f32 = np.float32
+        E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
+        # Tables are built as flat row gathers minus repeated observer rows: numpy broadcasting over small
+        # trailing axes is several times slower than contiguous row operations.
+        own = np.concatenate([self.agent_pos[envs], self.agent_vel[envs]], axis=-1).astype(f32).reshape(E * N, 4)
+        origin = own.copy()
+        origin[:, 2:] = 0.0
+        allies = own.take(self._ally_rows[: E * N * (N - 1)], axis=0)
+        allies -= np.repeat(origin, N - 1, axis=0)
+        opp = np.concatenate([self.opp_pos[envs], self.opp_vel[envs]], axis=-1).astype(f32).reshape(E * M, 4)
+        opponents = opp.take(self._opp_rows[: E * N * M], axis=0)
+        opponents -= np.repeat(origin, M, axis=0)
+        mask = np.repeat(self.alive[envs].astype(f32), N, axis=0)  # (E * N, M)
+        opponents *= mask.reshape(-1, 1)
+        team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
-            layout.SELF: own.reshape(E * N, 4).astype(np.float32),
-            layout.ALLIES: allies.reshape(E * N, N - 1, 4).astype(np.float32),
-            layout.ALLIES_MASK: np.ones((E * N, N - 1), dtype=np.float32),
-            layout.OPPONENTS: opponents.reshape(E * N, M, 4).astype(np.float32),
-            layout.OPPONENTS_MASK: np.repeat(alive_f, N, axis=0),
+            layout.SELF: own,
+            layout.ALLIES: allies.reshape(E * N, N - 1, 4),
+            layout.ALLIES_MASK: np.ones((E * N, N - 1), dtype=f32),
+            layout.OPPONENTS: opponents.reshape(E * N, M, 4),
+            layout.OPPONENTS_MASK: mask,
             layout.TEAM: np.repeat(team, N, axis=0),
         }
 

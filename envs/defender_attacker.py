@@ -7,7 +7,7 @@ import numpy as np
 from . import velocity_obstacle
 from .config import DefenderAttackerConfig
 from .core import BatchedTask
-from .physics import clip_norm
+from .physics import clip_norm, norm2
 
 _BASE = np.zeros(2)
 
@@ -49,8 +49,7 @@ class DefenderAttackerTask(BatchedTask):
 
     def _failure(self) -> np.ndarray:
         reach = self.config.base_radius + self.config.opponent_size
-        d2 = np.einsum("...i,...i->...", self.opp_pos, self.opp_pos)
-        return ((d2 < reach * reach) & self.alive).any(axis=1)
+        return ((norm2(self.opp_pos) < reach) & self.alive).any(axis=1)
 
     def _failure_penalty(self) -> float:
         return self.config.failure_penalty

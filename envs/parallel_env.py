@@ -48,13 +48,13 @@ class AdversarialParallelEnv(ParallelEnv):
         return self._action_space
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        if options:
-            raise ValueError(f"reset options are not supported, got {options!r}")
+        # Reset options carry nothing for these tasks; PettingZoo's API test requires they be accepted.
         if seed is not None:
             self._task.seed(0, seed)
         self._task.reset([0])
         self.agents = list(self.possible_agents)
-        return self._split(self._task.observe()), {a: self._info(None) for a in self.agents}
+        # Empty reset infos: SuperSuit merges them over the final step's infos of the previous episode.
+        return self._split(self._task.observe()), {a: {} for a in self.agents}
 
     def step(self, actions: dict):
         if not self.agents:
@@ -89,12 +89,9 @@ class AdversarialParallelEnv(ParallelEnv):
     def _split(self, rows: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
         return {a: {k: v[i] for k, v in rows.items()} for i, a in enumerate(self.possible_agents)}
 
-    def _info(self, out: dict | None) -> dict:
-        if out is None:
-            return {"opponents_alive": self.config.n_opponents, "captures": 0, "success": False, "failure": False}
+    def _info(self, out: dict) -> dict:
         return {
             "opponents_alive": int(out["alive"][0]),
             "captures": int(out["captures"][0]),
             "success": bool(out["success"][0]),
-            "failure": bool(out["failure"][0]),
         }

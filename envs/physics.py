@@ -8,10 +8,15 @@ import numpy as np
 MOVES = np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
 
 
+def norm2(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm of the rows of ``v`` (..., 2); component-wise, faster than einsum on small trailing axes."""
+    x, y = v[..., 0], v[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def clip_norm(v: np.ndarray, limit: float | np.ndarray) -> np.ndarray:
     """Scale the rows of ``v`` (..., 2) down to a norm of at most ``limit``."""
-    norm = np.sqrt(np.einsum("...i,...i->...", v, v))
-    scale = np.minimum(1.0, limit / np.maximum(norm, 1e-12))
+    scale = np.minimum(1.0, limit / np.maximum(norm2(v), 1e-12))
     return v * scale[..., None]
 
 
@@ -40,7 +45,8 @@ def integrate(
         vel[hit] = 0.0
 
 
-def pairwise_offsets(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Offsets ``b_j - a_i`` (E, I, J, 2) and distances (E, I, J) between two entity sets (E, I, 2), (E, J, 2)."""
-    d = b[:, None, :, :] - a[:, :, None, :]
-    return d, np.sqrt(np.einsum("...i,...i->...", d, d))
+def pairwise_offsets(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets ``b_j - a_i`` as x and y components (E, I, J) and distances (E, I, J) between (E, I, 2), (E, J, 2)."""
+    dx = b[:, None, :, 0] - a[:, :, None, 0]
+    dy = b[:, None, :, 1] - a[:, :, None, 1]
+    return dx, dy, np.sqrt(dx * dx + dy * dy)

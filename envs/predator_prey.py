@@ -6,7 +6,7 @@ import numpy as np
 
 from .config import PredatorPreyConfig
 from .core import BatchedTask
-from .physics import pairwise_offsets
+from .physics import norm2, pairwise_offsets
 
 
 class PredatorPreyTask(BatchedTask):
@@ -27,8 +27,8 @@ class PredatorPreyTask(BatchedTask):
         prey = rng.uniform(-lim, lim, (self.n_opponents, 2))
         # Resample crowded prey a bounded number of times; a crowded arena may leave a few close.
         for _ in range(64):
-            dist = np.linalg.norm(prey[:, None] - agents[None], axis=-1).min(axis=1)
-            crowded = dist < cfg.spawn_clearance
+            d = prey[:, None] - agents[None]
+            crowded = (d * d).sum(axis=-1).min(axis=1) < cfg.spawn_clearance**2
             if not crowded.any():
                 break
             prey[crowded] = rng.uniform(-lim, lim, (int(crowded.sum()), 2))
@@ -36,12 +36,12 @@ class PredatorPreyTask(BatchedTask):
 
     def _opponent_accel(self) -> np.ndarray:
         cfg = self.config
-        offsets, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # predator -> prey, (E, N, M)
+        dx, dy, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # predator -> prey, (E, N, M)
         weight = cfg.repulsion_gain * np.clip(1.0 - dist / cfg.repulsion_range, 0.0, None)
-        away = (offsets * (weight / np.maximum(dist, 1e-9))[..., None]).sum(axis=1)  # (E, M, 2)
+        weight /= np.maximum(dist, 1e-9)
+        away = np.stack([(dx * weight).sum(axis=1), (dy * weight).sum(axis=1)], axis=-1)  # (E, M, 2)
         edge = cfg.arena_half_size
         near_low = np.clip(1.0 - (self.opp_pos + edge) / cfg.wall_range, 0.0, None)
         near_high = np.clip(1.0 - (edge - self.opp_pos) / cfg.wall_range, 0.0, None)
         force = away + cfg.wall_gain * (near_low - near_high)
-        norm = np.sqrt(np.einsum("...i,...i->...", force, force))
-        return force * (cfg.opponent_accel / np.maximum(norm, 1.0))[..., None]
+        return force * (cfg.opponent_accel / np.maximum(norm2(force), 1.0))[..., None]

@@ -73,25 +73,20 @@ class NativeVecEnv(VecEnv):
         obs = self.task.observe()
         N = self.n_agents
         done = out["terminated"] | out["truncated"]
-        rows = zip(out["alive"].tolist(), out["captures"].tolist(), out["success"].tolist(), out["failure"].tolist())
-        infos = [
-            {"opponents_alive": a, "captures": c, "success": s, "failure": f}
-            for a, c, s, f in rows
-            for _ in range(N)
-        ]
+        rows = zip(out["alive"].tolist(), out["captures"].tolist(), out["success"].tolist())
+        infos = [{"opponents_alive": a, "captures": c, "success": s} for a, c, s in rows for _ in range(N)]
         ended = np.flatnonzero(done)
         if ended.size:
-            for e in ended.tolist():
-                truncated = bool(out["truncated"][e])
-                success = bool(out["success"][e])
-                for r in range(e * N, (e + 1) * N):
-                    info = infos[r]
-                    info["terminal_observation"] = {k: v[r].copy() for k, v in obs.items()}
-                    info["TimeLimit.truncated"] = truncated
-                    info["is_success"] = success
+            rows_idx = (ended[:, None] * N + np.arange(N)).ravel()
+            terminal = {k: v[rows_idx] for k, v in obs.items()}
+            for j, r in enumerate(rows_idx.tolist()):
+                e = r // N
+                info = infos[r]
+                info["terminal_observation"] = {k: v[j] for k, v in terminal.items()}
+                info["TimeLimit.truncated"] = bool(out["truncated"][e])
+                info["is_success"] = bool(out["success"][e])
             self.task.reset(ended)
             fresh = self.task.observe(ended)
-            rows_idx = (ended[:, None] * N + np.arange(N)).ravel()
             for k, v in fresh.items():
                 obs[k][rows_idx] = v
         return obs, np.repeat(out["reward"], N), np.repeat(done, N), infos
@@ -139,6 +134,11 @@ def _supersuit_vec_env(task: str, n_envs: int, render_mode: str | None, **option
             self._pending_seed = None
             observations, self.reset_infos = self.venv.reset(seed=seed, options=options)
             return observations
+
+        def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+            if attr_name == "render_mode":  # ConcatVecEnv has no get_attr
+                return [self.render_mode] * self.num_envs
+            return super().get_attr(attr_name, indices)
 
         def step_wait(self):
             observations, rewards, terminations, truncations, infos = self.venv.step_wait()

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .physics import norm2
+
 _INADMISSIBLE = 1e6
 
 
@@ -53,20 +55,22 @@ def plan(
     :return: chosen velocities ``(E, M, 2)``
     """
     to_goal = goal - pos
-    dist_goal = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+    dist_goal = norm2(to_goal)[..., None]
     direction = np.where(dist_goal > 1e-9, to_goal / np.maximum(dist_goal, 1e-9), np.array([1.0, 0.0]))
     cands = candidate_velocities(direction, max_speed, headings, speeds)  # (E, M, C, 2)
     preferred = cands[..., :1, :]
 
-    x = (obstacle_pos[:, None, :, :] - pos[:, :, None, :])[:, :, None]  # (E, M, 1, K, 2)
-    w = cands[:, :, :, None, :] - obstacle_vel[:, None, None, :, :]  # (E, M, C, K, 2)
-    ww = np.einsum("...i,...i->...", w, w)
-    t_close = np.clip(np.einsum("...i,...i->...", x, w) / np.maximum(ww, 1e-12), 0.0, horizon)
-    closest = x - w * t_close[..., None]
-    miss = np.sqrt(np.einsum("...i,...i->...", closest, closest))  # (E, M, C, K)
+    # Component-wise: trailing axes of size 2 are slow in numpy. Shapes (E, M, C, K).
+    x = (obstacle_pos[:, None, :, 0] - pos[:, :, None, 0])[:, :, None]
+    y = (obstacle_pos[:, None, :, 1] - pos[:, :, None, 1])[:, :, None]
+    wx = cands[..., 0, None] - obstacle_vel[:, None, None, :, 0]
+    wy = cands[..., 1, None] - obstacle_vel[:, None, None, :, 1]
+    t_close = np.clip((x * wx + y * wy) / np.maximum(wx * wx + wy * wy, 1e-12), 0.0, horizon)
+    cx, cy = x - wx * t_close, y - wy * t_close
+    miss = np.sqrt(cx * cx + cy * cy)
     penetration = np.clip(radius - miss, 0.0, None).sum(axis=-1)  # (E, M, C)
 
-    deviation = np.linalg.norm(cands - preferred, axis=-1)
+    deviation = norm2(cands - preferred)
     cost = deviation + np.where(penetration > 0.0, _INADMISSIBLE * (1.0 + penetration), 0.0)
     best = cost.argmin(axis=-1)
     return np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]

@@ -1,0 +1,91 @@
+"""Environment throughput: native batched backend vs the SuperSuit path vs mpe2 simple_tag through SuperSuit.
+
+Prints env-steps/s (games stepped per second) and agent-steps/s (VecEnv rows per second) for each backend,
+scenario and number of environments, all measured in this run with one process, then the targets as ratios
+against the baseline measured here.
+
+    python bench/env_throughput.py            # full table (about a minute)
+    python bench/env_throughput.py --quick    # shorter timing windows
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
+from bench.machine import describe  # noqa: E402
+
+SCENARIOS = [("predator-prey", 5, 2), ("predator-prey", 20, 6), ("defender-attacker", 10, 15)]
+N_ENVS = (1, 16, 128)
+
+
+def mpe2_simple_tag(n_envs: int):
+    """The outside baseline: mpe2 simple_tag (1 good, 3 adversaries), padded and vectorised by SuperSuit."""
+    import supersuit as ss
+    from mpe2 import simple_tag_v3
+
+    env = simple_tag_v3.parallel_env(num_good=1, num_adversaries=3, num_obstacles=2, continuous_actions=False)
+    env = ss.pad_action_space_v0(ss.pad_observations_v0(env))
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), n_envs, base_class="stable_baselines3")
+    venv.reset()
+    return venv, 4
+
+
+def measure(venv, n_envs: int, agents_per_env: int, seconds: float) -> tuple[float, float]:
+    """Step a reset ``venv`` with random actions for at least ``seconds``; return (env-steps/s, agent-steps/s)."""
+    rng = np.random.default_rng(0)
+    actions = rng.integers(5, size=(64, venv.num_envs))
+    for i in range(3):
+        venv.step(actions[i])
+    steps, start = 0, time.perf_counter()
+    while True:
+        venv.step(actions[steps % 64])
+        steps += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds and steps >= 5:
+            break
+    env_steps = steps * n_envs / elapsed
+    return env_steps, env_steps * agents_per_env
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter timing windows")
+    args = parser.parse_args()
+    seconds = 0.3 if args.quick else 1.0
+    rows, results = [], {}
+    for n_envs in N_ENVS:
+        venv, k = mpe2_simple_tag(n_envs)
+        results[("mpe2", "simple_tag 3v1", n_envs)] = measure(venv, n_envs, k, seconds)
+    for task, n, m in SCENARIOS:
+        for backend in envs.BACKENDS:
+            for n_envs in N_ENVS:
+                venv = envs.make_vec_env(task, n_envs, n, m, seed=0, backend=backend, monitor=False)
+                venv.reset()
+                results[(backend, f"{task} {n}v{m}", n_envs)] = measure(venv, n_envs, n, seconds)
+    print(f"machine: {describe()}")
+    print("| backend | scenario | envs | env-steps/s | agent-steps/s |")
+    print("|---|---|---:|---:|---:|")
+    for (backend, scenario, n_envs), (es, ags) in results.items():
+        rows.append((backend, scenario, n_envs))
+        print(f"| {backend} | {scenario} | {n_envs} | {es:,.0f} | {ags:,.0f} |")
+    base = results[("mpe2", "simple_tag 3v1", 128)][0]
+    small = results[("native", "predator-prey 5v2", 128)][0]
+    large = results[("native", "predator-prey 20v6", 128)][0]
+    ss_small = results[("supersuit", "predator-prey 5v2", 128)][0]
+    print()
+    print(f"baseline mpe2 simple_tag via SuperSuit, 128 envs: {base:,.0f} env-steps/s")
+    print(f"native pp 5v2 / baseline at 128 envs: {small / base:.0f}x (target >= 100x)")
+    print(f"cost of a pp 20v6 env-step / a pp 5v2 env-step at 128 envs: {small / large:.2f}x (target <= 4x)")
+    print(f"SuperSuit backend pp 5v2 / baseline at 128 envs: {ss_small / base:.2f}x (target >= 1x)")
+
+
+if __name__ == "__main__":
+    main()
