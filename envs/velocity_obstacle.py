@@ -54,10 +54,13 @@ def plan(
     :param horizon: only collisions within this time count
     :return: chosen velocities ``(E, M, 2)``
     """
-    to_goal = goal - pos
+    # float32 and in-place arithmetic: the (E, M, C, K) tensors dominate the cost and are bandwidth bound.
+    f32 = np.float32
+    pos, obstacle_pos, obstacle_vel = pos.astype(f32), obstacle_pos.astype(f32), obstacle_vel.astype(f32)
+    to_goal = np.asarray(goal, dtype=f32) - pos
     dist_goal = norm2(to_goal)[..., None]
-    direction = np.where(dist_goal > 1e-9, to_goal / np.maximum(dist_goal, 1e-9), np.array([1.0, 0.0]))
-    cands = candidate_velocities(direction, max_speed, headings, speeds)  # (E, M, C, 2)
+    direction = np.where(dist_goal > 1e-9, to_goal / np.maximum(dist_goal, 1e-9), np.array([1.0, 0.0], f32))
+    cands = candidate_velocities(direction, max_speed, headings, speeds).astype(f32)  # (E, M, C, 2)
     preferred = cands[..., :1, :]
 
     # Component-wise: trailing axes of size 2 are slow in numpy. Shapes (E, M, C, K).
@@ -65,12 +68,26 @@ def plan(
     y = (obstacle_pos[:, None, :, 1] - pos[:, :, None, 1])[:, :, None]
     wx = cands[..., 0, None] - obstacle_vel[:, None, None, :, 0]
     wy = cands[..., 1, None] - obstacle_vel[:, None, None, :, 1]
-    t_close = np.clip((x * wx + y * wy) / np.maximum(wx * wx + wy * wy, 1e-12), 0.0, horizon)
-    cx, cy = x - wx * t_close, y - wy * t_close
-    miss = np.sqrt(cx * cx + cy * cy)
-    penetration = np.clip(radius - miss, 0.0, None).sum(axis=-1)  # (E, M, C)
+    t_close = x * wx
+    t_close += y * wy
+    ww = wx * wx
+    ww += wy * wy
+    np.maximum(ww, 1e-12, out=ww)
+    t_close /= ww
+    np.clip(t_close, 0.0, horizon, out=t_close)
+    wx *= t_close
+    wy *= t_close
+    np.subtract(x, wx, out=wx)
+    np.subtract(y, wy, out=wy)
+    wx *= wx
+    wy *= wy
+    wx += wy
+    np.sqrt(wx, out=wx)  # miss distance at closest approach within the horizon
+    np.subtract(radius, wx, out=wx)
+    np.maximum(wx, 0.0, out=wx)
+    penetration = wx.sum(axis=-1)  # (E, M, C)
 
     deviation = norm2(cands - preferred)
     cost = deviation + np.where(penetration > 0.0, _INADMISSIBLE * (1.0 + penetration), 0.0)
     best = cost.argmin(axis=-1)
-    return np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    return np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :].astype(np.float64)
