@@ -79,9 +79,10 @@ class AgentGraphReasoning(nn.Module):
         """
         h_self = self.agent_encoder(self_obs)
         h_opp = self.opponent_encoder(opponents)
-        scores = th.einsum("rd,rmd->rm", h_self, h_opp) * self.scale
+        # Broadcast products beat batched matmuls of (1 x d) matrices on CPU.
+        scores = (h_self[:, None, :] * h_opp).sum(dim=-1) * self.scale
         weights = masked_softmax(scores, opponents_mask)
-        h_o = th.einsum("rm,rmd->rd", weights, h_opp)
+        h_o = (weights[..., None] * h_opp).sum(dim=1)
         return th.cat([h_o, h_self], dim=-1)
 
 
@@ -131,7 +132,8 @@ class OpponentGraphReasoning(nn.Module):
         scores = self.target_score(z_opp) + self.source_score(z_src).transpose(1, 2)
         scores = F.leaky_relu(scores, self.negative_slope)
         weights = masked_softmax(scores, src_mask[:, None, :])
-        return th.relu(weights @ self.message(z_src))
+        # sum_k a_jk W z_k = W (sum_k a_jk z_k): the linear map runs on M rows instead of N + M.
+        return th.relu(self.message(weights @ z_src))
 
 
 class StatePredictor(nn.Module):
@@ -210,7 +212,7 @@ class TeamCommunication(nn.Module):
     :param n_hops: ``K``
     """
 
-    def __init__(self, hidden_dim: int, n_heads: int = 4, n_hops: int = 3):
+    def __init__(self, hidden_dim: int, n_heads: int = 1, n_hops: int = 3):
         super().__init__()
         if hidden_dim % n_heads != 0:
             raise ValueError(f"hidden_dim={hidden_dim} must be a multiple of n_heads={n_heads}")
@@ -228,12 +230,19 @@ class TeamCommunication(nn.Module):
         :return: ``h^c`` of shape ``(B, N, d)``
         """
         batch, n, dim = m.shape
+        heads = self.n_heads
         h = m
-        mask = neighbours[:, None]
+        # One head needs no head axis: (B, N, d) goes straight into the fused attention kernel.
+        mask = neighbours if heads == 1 else neighbours[:, None]
         for _ in range(self.n_hops):
-            q, k, v = self.qkv(h).view(batch, n, 3, self.n_heads, dim // self.n_heads).permute(2, 0, 3, 1, 4)
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-            h = th.relu(out.transpose(1, 2).reshape(batch, n, dim))
+            qkv = self.qkv(h)
+            if heads == 1:
+                q, k, v = qkv.chunk(3, dim=-1)
+                h = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            else:
+                q, k, v = qkv.view(batch, n, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
+                h = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(batch, n, dim)
+            h = th.relu(h)
         return h
 
 

@@ -1,0 +1,106 @@
+"""Evaluate trained policies beside the random and greedy reference teams: MR, SR and EL with 95% CIs.
+
+    python evaluate.py runs/RUN --episodes 1000                  # Table I block of the run's final scenario
+    python evaluate.py runs/RUN --agents 7 --opponents 3         # the same weights on another team size
+    python evaluate.py runs/CPF runs/TRANSFER --generalize       # Table III / Fig. 4 sweep, side by side
+    python evaluate.py runs/RUN --render episode.gif --plot      # a GIF and the training curves
+    python evaluate.py --task predator-prey --agents 5 --opponents 2   # reference teams only
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rgr_cli.errors import CLIError, exit_on_error
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rgr_cli.parsing import parse_eval
+
+    args = parse_eval(sys.argv[1:] if argv is None else argv)
+
+    import torch as th
+
+    if args.torch_threads:
+        th.set_num_threads(args.torch_threads)
+
+    from pathlib import Path
+
+    from rgr_cli import runs
+    from rgr_cli.config import DEFAULT_SIZES, METHOD_LABELS, Scenario, parse_scenarios
+    from rgr_cli.evaluation import REFERENCES, evaluate, generalization_scenarios
+    from rgr_cli.media import record_episode_gif
+    from rgr_cli.model import load_for_eval, make_env, resolve_device
+    from rgr_cli.plots import plot_generalization, plot_training_curves
+    from rgr_cli.rollout import greedy_policy, model_policy
+    from rgr_cli.tables import generalization_table, results_table, write_results
+
+    policies = [runs.resolve_policy(target, args.method, args.task) for target in args.runs]
+    tasks = {p.task for p in policies} | ({args.task} if args.task != "auto" else set())
+    if len(tasks) > 1:
+        raise CLIError(f"the runs were trained on different tasks {sorted(tasks)}; evaluate them separately")
+    task = tasks.pop()
+    labels = [p.label for p in policies]
+    for i, p in enumerate(policies):
+        if labels.count(p.label) > 1:
+            policies[i] = runs.PolicyRef(f"{p.label} ({Path(args.runs[i]).name})", p.method, p.model_path, p.task,
+                                         p.trained_on, p.max_cycles, p.run_dir)
+    trained = policies[0].trained_on if policies else Scenario(*DEFAULT_SIZES[task])
+    base = Scenario(args.agents or trained.n_agents, args.opponents or trained.n_opponents)
+    scenarios = parse_scenarios(args.scenarios) or (generalization_scenarios(base) if args.generalize else [base])
+    max_cycles = args.max_cycles or (policies[0].max_cycles if policies else 50)
+    device = resolve_device(args.device)
+    out_dir = Path(args.out_dir) if args.out_dir else (
+        (policies[0].run_dir / runs.EVAL) if policies and policies[0].run_dir else runs.RUNS_ROOT / runs.EVAL
+    )
+
+    if args.episodes:
+        references = REFERENCES if args.references else ()
+        print(f"{task}: {len(policies)} polic{'y' if len(policies) == 1 else 'ies'} + {len(references)} reference "
+              f"teams on {', '.join(map(str, scenarios))}, {args.episodes} episodes each", flush=True)
+        summaries = evaluate(
+            task, scenarios, policies, references, args.episodes, args.n_envs, args.seed, max_cycles,
+            deterministic=args.deterministic, device=device,
+            on_result=lambda s: print(f"  {s.scenario} {s.policy}: SR {s.sr:.1f}%  EL {s.el:.1f}  MR {s.mr:.2f}",
+                                      flush=True),
+        )
+        title = f"{task}, {args.episodes} test episodes per row (95% CI)"
+        if args.generalize:
+            table = generalization_table(summaries, title=f"Generalisation: {title}")
+            figure = plot_generalization(summaries, out_dir / "generalization.png")
+            print(f"figure: {figure}")
+        else:
+            table = results_table(summaries, title=title)
+        paths = write_results(summaries, out_dir, table, stem="generalization" if args.generalize else "results")
+        print(table)
+        print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
+
+    if args.render:
+        def env_for_gif(mode):
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles, render_mode=mode)
+
+        if policies:
+            probe = env_for_gif(None)
+            act = model_policy(load_for_eval(policies[0].model_path, probe, device), args.deterministic)
+            who = policies[0].label
+        else:
+            act, who = greedy_policy(task), METHOD_LABELS["greedy"]
+        gif = record_episode_gif(env_for_gif, act, scenarios[0].n_agents, args.render)
+        print(f"GIF of {who} on {scenarios[0]}: {gif}")
+
+    if args.plot:
+        run_dirs = [p.run_dir for p in policies if p.run_dir is not None]
+        if not run_dirs:
+            raise CLIError("--plot needs run folders (with progress.csv or tb/), not bare model files")
+        labels = [f"{p.label} {p.trained_on} (seed {runs.load_config(p.run_dir)[0].seed})"
+                  for p in policies if p.run_dir is not None]
+        try:
+            figure = plot_training_curves(run_dirs, labels, out_dir / "training_curves.png")
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        print(f"training curves: {figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    exit_on_error(main)

@@ -1,0 +1,326 @@
+"""The arguments of ``train.py`` and ``evaluate.py``, the paper presets, and their validation.
+
+Both scripts share :class:`Scenario`, the task names and the method names defined here; every check of a
+user-given value lives in :func:`validate_train` / :func:`validate_eval` so a bad value is one line of error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+import tyro
+
+from .errors import CLIError
+
+Task = Literal["predator-prey", "defender-attacker"]
+Method = Literal["cpf-rgr", "transfer"]
+PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker"]
+
+TASK_NAMES: tuple[str, ...] = ("predator-prey", "defender-attacker")
+METHOD_NAMES: tuple[str, ...] = ("cpf-rgr", "transfer")
+METHOD_LABELS = {"cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "greedy": "Greedy (scripted)", "random": "Random"}
+DEFAULT_SIZES = {"predator-prey": (5, 2), "defender-attacker": (2, 3)}
+PAPER_CURRICULA = {
+    "predator-prey": "5v2,7v3,10v4,15v5,20v6",
+    "defender-attacker": "2v3,3v5,5v8,7v10,10v15",
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A team size against a number of opponents, written ``NvM`` (``5v2``: 5 agents, 2 opponents)."""
+
+    n_agents: int
+    n_opponents: int
+
+    def __str__(self) -> str:
+        return f"{self.n_agents}v{self.n_opponents}"
+
+    @classmethod
+    def parse(cls, text: str) -> Scenario:
+        m = re.fullmatch(r"\s*(\d+)\s*(?:v|vs\.?|x)\s*(\d+)\s*", text, flags=re.IGNORECASE)
+        if not m:
+            raise CLIError(f"cannot read scenario {text!r}; write it as AGENTSvOPPONENTS, e.g. 5v2")
+        scenario = cls(int(m.group(1)), int(m.group(2)))
+        if scenario.n_agents < 1 or scenario.n_opponents < 1:
+            raise CLIError(f"scenario {text!r} needs at least 1 agent and 1 opponent")
+        return scenario
+
+
+def parse_scenarios(text: str) -> list[Scenario]:
+    """``"5v2,7v3"`` -> ``[Scenario(5, 2), Scenario(7, 3)]``; an empty string gives an empty list."""
+    return [Scenario.parse(part) for part in text.split(",") if part.strip()]
+
+
+@dataclass
+class TrainArgs:
+    """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
+
+    With no arguments: CPF-RGR on predator-prey 5v2 with a budget that fits in about half an hour of one CPU
+    core, then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
+    the paper's curriculum. Budgets count environment steps (one step of one game).
+    """
+
+    task: Task = "predator-prey"
+    """Which adversarial task to train on."""
+    agents: int | None = None
+    """Team size of a single-stage run (task default: 5 predators / 2 defenders); ignored with --curriculum."""
+    opponents: int | None = None
+    """Number of opponents of a single-stage run (task default: 2 prey / 3 attackers); ignored with --curriculum."""
+    method: Method = "cpf-rgr"
+    """cpf-rgr: the full relational graph reasoning model; transfer: the TRANSFER baseline (no opponent graph)."""
+    preset: PresetName = "none"
+    """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
+    curriculum: str = ""
+    """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
+    total_timesteps: int | None = 1_500_000
+    """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
+    Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
+    updates_per_stage: int | None = None
+    """PPO updates (rollouts of --n-envs x --n-steps) per curriculum stage, used when --total-timesteps is None."""
+    stage_until_success: float | None = None
+    """End a stage early once the rolling success rate (last 100 episodes) reaches this fraction, e.g. 0.95."""
+    n_envs: int = 32
+    """Parallel games; the VecEnv has --n-envs x team-size rows."""
+    n_steps: int = 64
+    """Steps per game in one rollout; one PPO update uses --n-envs x --n-steps environment steps."""
+    seed: int = 0
+    """Seed of the model and of the environments."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device; auto takes CUDA when available."""
+    run_dir: str | None = None
+    """Where checkpoints, logs and results go (default: runs/{task}__{method}__{seed}__{time})."""
+    backend: Literal["native", "supersuit"] = "native"
+    """native: one batched step for all games; supersuit: the canonical PettingZoo -> SuperSuit path (slower)."""
+    track: bool = False
+    """Log to Weights & Biases (offline automatically without a login); TensorBoard is always written."""
+    wandb_project: str = "sb3-rgr"
+    """W&B project."""
+    wandb_entity: str | None = None
+    """W&B entity (team or user)."""
+    resume: bool = False
+    """Continue the run in --run-dir (or the newest matching run under runs/) from its newest good checkpoint."""
+
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    n_minibatches: int = 4
+    """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
+    n_epochs: int = 4
+    """PPO epochs per update."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_range: float = 0.2
+    """PPO clipping range."""
+    ent_coef: float = 0.01
+    """Entropy coefficient (paper: 0.01)."""
+    vf_coef: float = 0.5
+    """Value loss coefficient (paper: 0.5)."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping norm."""
+    pred_coef: float = 1.0
+    """Coefficient of the auxiliary opponent-state prediction loss (cpf-rgr only)."""
+    beta: float = 0.01
+    """Weight of the intrinsic prediction reward (paper: 0.01; cpf-rgr only)."""
+    intrinsic_sign: float = -1.0
+    """Sign of the intrinsic reward: -1 rewards accurate prediction, +1 rewards surprise (cpf-rgr only)."""
+    hidden_dim: int = 64
+    """Width of the entity encoders, attention and heads."""
+    n_heads: int = 1
+    """Attention heads of the communication transformer."""
+    n_hops: int = 3
+    """Communication hops K (paper: 3)."""
+    comm_range: float | None = None
+    """Agents farther apart than this do not communicate (None: everyone talks to everyone)."""
+    max_cycles: int = 50
+    """Episode limit in steps."""
+
+    checkpoint_every: int = 10
+    """Write a checkpoint every this many updates (and always at the end of a stage)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk (older ones are deleted after a newer one is safely written)."""
+    gif_every: int = 100
+    """With --track: log a rendered episode GIF every this many updates (0: never)."""
+    eval_episodes: int = 1000
+    """Episodes of the evaluation printed at the end (0: skip it)."""
+    eval_envs: int = 100
+    """Parallel games of that evaluation."""
+    torch_threads: int = 1
+    """torch.set_num_threads (0: leave torch's default)."""
+    progress: bool = True
+    """Show a live progress bar (a line per checkpoint instead when stderr is not a terminal)."""
+
+
+PAPER_PPO = dict(
+    n_envs=128,
+    n_steps=128,
+    total_timesteps=None,
+    updates_per_stage=5000,
+    # The paper states only the loss weights and the rollout size; the rest follows TRANSFER's code.
+    learning_rate=1e-4,
+    n_epochs=4,
+    n_minibatches=32,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_range=0.2,
+    ent_coef=0.01,
+    vf_coef=0.5,
+    max_grad_norm=0.5,
+    beta=0.01,
+    hidden_dim=128,
+    n_hops=3,
+    checkpoint_every=50,
+)
+
+PRESETS: dict[str, dict] = {
+    "paper-predator-prey": dict(task="predator-prey", curriculum=PAPER_CURRICULA["predator-prey"], **PAPER_PPO),
+    "paper-defender-attacker": dict(
+        task="defender-attacker", curriculum=PAPER_CURRICULA["defender-attacker"], **PAPER_PPO
+    ),
+}
+
+# Options that define what is trained; a resumed run must keep them.
+STRUCTURAL_FIELDS = (
+    "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
+    "hidden_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
+)
+
+
+def preset_defaults(name: str, base: TrainArgs | None = None) -> TrainArgs:
+    """The argument defaults of a preset (``"none"``: the embedded default run)."""
+    base = base or TrainArgs()
+    if name == "none":
+        return dataclasses.replace(base, preset="none")
+    if name not in PRESETS:
+        raise CLIError(f"unknown preset {name!r}; choose one of {['none', *PRESETS]}")
+    return dataclasses.replace(base, preset=name, **PRESETS[name])
+
+
+def stages_of(args: TrainArgs) -> list[Scenario]:
+    """The curriculum stages of a run (one stage when --curriculum is empty)."""
+    stages = parse_scenarios(args.curriculum)
+    if stages:
+        return stages
+    default_n, default_m = DEFAULT_SIZES[args.task]
+    return [Scenario(args.agents or default_n, args.opponents or default_m)]
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise CLIError(message)
+
+
+def _finite(name: str, value: float) -> None:
+    _require(math.isfinite(value), f"--{name} must be a finite number, got {value!r}")
+
+
+def validate_train(args: TrainArgs) -> None:
+    """Raise :class:`CLIError` naming the first bad option."""
+    _require(args.task in TASK_NAMES, f"unknown task {args.task!r}; choose one of {TASK_NAMES}")
+    _require(args.method in METHOD_NAMES, f"unknown method {args.method!r}; choose one of {METHOD_NAMES}")
+    for name in ("agents", "opponents"):
+        value = getattr(args, name)
+        _require(value is None or value >= 1, f"--{name} must be >= 1, got {value}")
+    stages = stages_of(args)
+    for name in ("n_envs", "n_steps", "n_minibatches", "n_epochs", "hidden_dim", "n_heads", "max_cycles",
+                 "checkpoint_every", "keep_checkpoints", "eval_envs"):
+        _require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("n_hops", "gif_every", "eval_episodes", "torch_threads", "seed"):
+        _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    _require(args.hidden_dim % args.n_heads == 0,
+             f"--hidden-dim ({args.hidden_dim}) must be a multiple of --n-heads ({args.n_heads})")
+    if args.total_timesteps is not None:
+        _require(args.total_timesteps > 0, f"--total-timesteps must be > 0, got {args.total_timesteps}")
+        per_stage_quantum = args.n_envs * len(stages)
+        _require(
+            args.total_timesteps % per_stage_quantum == 0,
+            f"--total-timesteps ({args.total_timesteps}) must be a multiple of --n-envs x stages "
+            f"({args.n_envs} x {len(stages)} = {per_stage_quantum}) so every stage ends exactly on it",
+        )
+    else:
+        _require(args.updates_per_stage is not None,
+                 "give a budget: --total-timesteps or --updates-per-stage")
+    if args.updates_per_stage is not None:
+        _require(args.updates_per_stage >= 1, f"--updates-per-stage must be >= 1, got {args.updates_per_stage}")
+    if args.stage_until_success is not None:
+        _require(0.0 < args.stage_until_success <= 1.0,
+                 f"--stage-until-success must be in (0, 1], got {args.stage_until_success}")
+    for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef", "max_grad_norm",
+                 "pred_coef", "beta", "intrinsic_sign"):
+        _finite(name.replace("_", "-"), getattr(args, name))
+    _require(args.learning_rate > 0, f"--learning-rate must be > 0, got {args.learning_rate}")
+    _require(0.0 <= args.gamma <= 1.0, f"--gamma must be in [0, 1], got {args.gamma}")
+    _require(0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}")
+    _require(args.clip_range > 0, f"--clip-range must be > 0, got {args.clip_range}")
+    _require(args.max_grad_norm > 0, f"--max-grad-norm must be > 0, got {args.max_grad_norm}")
+    for name in ("ent_coef", "vf_coef", "pred_coef", "beta"):
+        _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    _require(args.intrinsic_sign in (-1.0, 1.0), f"--intrinsic-sign must be -1 or 1, got {args.intrinsic_sign}")
+    if args.comm_range is not None:
+        _finite("comm-range", args.comm_range)
+        _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")
+
+
+@dataclass
+class EvalArgs:
+    """Evaluate trained policies (and the random and greedy reference teams): MR, SR and EL with 95% CIs."""
+
+    runs: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR_OR_MODEL")] = field(
+        default_factory=list
+    )
+    """Run directories or model/checkpoint .zip files; several are compared side by side."""
+    episodes: int = 1000
+    """Episodes per scenario and policy, counted exactly (0: no evaluation, e.g. with --plot alone)."""
+    agents: int | None = None
+    """Team size to test (default: the size the run finished with)."""
+    opponents: int | None = None
+    """Number of opponents to test (default: the size the run finished with)."""
+    scenarios: str = ""
+    """Comma-separated scenarios to test, e.g. 5v1,5v3,7v3 (overrides --agents/--opponents)."""
+    method: Literal["auto", "cpf-rgr", "transfer"] = "auto"
+    """Architecture of a bare model file without a run config (auto: read it from the file)."""
+    task: Literal["auto", "predator-prey", "defender-attacker"] = "auto"
+    """Task to test on (auto: the run's task; required for reference rows without a run)."""
+    generalize: bool = False
+    """Test every policy on fewer and more opponents and other team sizes (the paper's Table III / Fig. 4)."""
+    references: bool = True
+    """Add the random team and the greedy scripted team as reference rows."""
+    n_envs: int = 100
+    """Games run in parallel."""
+    seed: int = 10_000
+    """Seed of the test episodes (distinct from training seeds)."""
+    deterministic: bool = True
+    """Take the most likely action (--no-deterministic samples from the policy)."""
+    max_cycles: int | None = None
+    """Episode limit (default: the run's)."""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """Torch device of the policies."""
+    out_dir: str | None = None
+    """Where results.md/.csv/.json (generalization.* with --generalize) and figures go (default: RUN/eval of the
+    first run, runs/eval without one)."""
+    render: str | None = None
+    """Write one episode of the first policy (or the greedy team) as a GIF to this path."""
+    plot: bool = False
+    """Draw the training curves of the given runs (success rate and return against env steps) to a PNG."""
+    torch_threads: int = 1
+    """torch.set_num_threads (0: leave torch's default)."""
+
+
+def validate_eval(args: EvalArgs) -> None:
+    """Raise :class:`CLIError` naming the first bad option."""
+    _require(args.episodes >= 0, f"--episodes must be >= 0, got {args.episodes}")
+    _require(args.n_envs >= 1, f"--n-envs must be >= 1, got {args.n_envs}")
+    _require(args.seed >= 0, f"--seed must be >= 0, got {args.seed}")
+    _require(args.torch_threads >= 0, f"--torch-threads must be >= 0, got {args.torch_threads}")
+    for name in ("agents", "opponents", "max_cycles"):
+        value = getattr(args, name)
+        _require(value is None or value >= 1, f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    parse_scenarios(args.scenarios)
+    _require(bool(args.runs) or args.task != "auto",
+             "give a run directory or model file, or --task for the reference teams alone")
+    _require(not args.plot or bool(args.runs), "--plot needs at least one run directory")

@@ -1,0 +1,61 @@
+"""Test episodes of trained policies and of the reference teams, summarised per scenario."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+from .config import METHOD_LABELS, Scenario
+from .model import load_for_eval, make_env
+from .rollout import greedy_policy, model_policy, random_policy, run_episodes
+from .runs import PolicyRef
+from .stats import Summary, summarize
+
+REFERENCES = ("greedy", "random")
+
+
+def generalization_scenarios(trained: Scenario) -> list[Scenario]:
+    """The paper's Table III / Fig. 4 sweep around a training scenario: the same team against 2 fewer to 2
+    more opponents, and one agent fewer / more against the trained number of opponents."""
+    n, m = trained.n_agents, trained.n_opponents
+    scenarios = [Scenario(n, k) for k in range(max(1, m - 2), m + 3)]
+    scenarios += [Scenario(k, m) for k in (n - 1, n + 1) if k >= 1]
+    return list(dict.fromkeys(scenarios))
+
+
+def evaluate(
+    task: str,
+    scenarios: Sequence[Scenario],
+    policies: Sequence[PolicyRef],
+    references: Sequence[str],
+    episodes: int,
+    n_envs: int,
+    seed: int,
+    max_cycles: int,
+    deterministic: bool = True,
+    device: str = "cpu",
+    on_result: Callable[[Summary], None] | None = None,
+) -> list[Summary]:
+    """Play ``episodes`` test episodes of every policy and reference team on every scenario.
+
+    All policies see the same seeded episodes of a scenario (same initial states for the same seed).
+    """
+    summaries = []
+    n_envs = max(1, min(n_envs, episodes))
+    for scenario in scenarios:
+        entries = [(p.label, p.method, p) for p in policies] + [(METHOD_LABELS[r], r, None) for r in references]
+        for label, method, ref in entries:
+            env = make_env(task, scenario, n_envs, seed, max_cycles)
+            if ref is not None:
+                act = model_policy(load_for_eval(ref.model_path, env, device), deterministic)
+            elif method == "greedy":
+                act = greedy_policy(task)
+            else:
+                act = random_policy(env.num_envs, seed)
+            result = run_episodes(env, act, episodes, scenario.n_agents)
+            env.close()
+            summary = summarize(label, method, task, str(scenario), result.returns, result.lengths,
+                                result.successes, trained_on=str(ref.trained_on) if ref else "")
+            summaries.append(summary)
+            if on_result is not None:
+                on_result(summary)
+    return summaries

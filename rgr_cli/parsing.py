@@ -1,0 +1,70 @@
+"""Command lines of ``train.py`` and ``evaluate.py``.
+
+``--preset`` and ``--resume`` change the *defaults* of every other option (a preset's settings, or the
+resumed run's saved arguments), so they are read first and the command line is then parsed by tyro with
+those defaults: explicit options always win, and ``--help`` shows the defaults that would apply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import tyro
+
+from . import runs
+from .config import STRUCTURAL_FIELDS, EvalArgs, TrainArgs, preset_defaults, validate_eval, validate_train
+from .errors import CLIError, parse_cli
+
+
+@dataclasses.dataclass
+class TrainInvocation:
+    args: TrainArgs
+    run_dir: Path
+    name: str
+    resume: bool
+
+
+def _prescan(argv: Sequence[str]) -> argparse.Namespace:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="none")
+    pre.add_argument("--run-dir", "--run_dir", dest="run_dir", default=None)
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--no-resume", dest="resume", action="store_false")
+    known, _ = pre.parse_known_args(list(argv))
+    return known
+
+
+def parse_train(argv: Sequence[str]) -> TrainInvocation:
+    """Parse and validate ``train.py``'s command line; raise :class:`CLIError` on a bad one."""
+    pre = _prescan(argv)
+    saved: TrainArgs | None = None
+    if pre.resume and "-h" not in argv and "--help" not in argv:
+        run_dir = Path(pre.run_dir) if pre.run_dir else runs.newest_run()
+        saved, name = runs.load_config(run_dir)
+        defaults = dataclasses.replace(saved, resume=True, run_dir=str(run_dir))
+    else:
+        defaults = preset_defaults(pre.preset)
+    args = parse_cli(lambda a: tyro.cli(TrainArgs, args=a, default=defaults, prog="train.py"), argv)
+    if saved is not None:
+        changed = [f for f in STRUCTURAL_FIELDS if getattr(args, f) != getattr(saved, f)]
+        if changed:
+            f = changed[0]
+            raise CLIError(
+                f"--{f.replace('_', '-')} cannot change on --resume (the run has {getattr(saved, f)!r}, "
+                f"got {getattr(args, f)!r}); start a new run instead"
+            )
+    validate_train(args)
+    if saved is None:
+        name = runs.run_name(args)
+        run_dir = Path(args.run_dir) if args.run_dir else runs.RUNS_ROOT / name
+    return TrainInvocation(args, run_dir, name, saved is not None)
+
+
+def parse_eval(argv: Sequence[str]) -> EvalArgs:
+    """Parse and validate ``evaluate.py``'s command line; raise :class:`CLIError` on a bad one."""
+    args = parse_cli(lambda a: tyro.cli(EvalArgs, args=a, prog="evaluate.py"), argv)
+    validate_eval(args)
+    return args

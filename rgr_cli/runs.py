@@ -1,0 +1,135 @@
+"""The layout of a run folder, and how ``evaluate.py`` turns a run folder or a model file into a policy.
+
+``RUN/config.json`` (the arguments), ``RUN/checkpoints/`` (see :mod:`rgr_cli.checkpoints`), ``RUN/stages/``
+(the final model of each curriculum stage), ``RUN/model.zip`` (the final model), ``RUN/tb/`` (TensorBoard),
+``RUN/progress.csv``, ``RUN/media/`` (GIFs), ``RUN/eval/`` (tables), ``RUN/wandb/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import METHOD_LABELS, Scenario, TrainArgs, stages_of
+from .errors import CLIError
+
+CONFIG = "config.json"
+MODEL = "model.zip"
+CHECKPOINTS = "checkpoints"
+STAGES = "stages"
+TENSORBOARD = "tb"
+PROGRESS = "progress.csv"
+MEDIA = "media"
+EVAL = "eval"
+RUNS_ROOT = Path("runs")
+
+
+def run_name(args: TrainArgs) -> str:
+    """CleanRL-style ``{task}__{method}__{seed}__{unix time}``."""
+    return f"{args.task}__{args.method}__{args.seed}__{int(time.time())}"
+
+
+def save_config(run_dir: Path, args: TrainArgs, name: str) -> None:
+    payload = {"run_name": name, "args": dataclasses.asdict(args)}
+    tmp = run_dir / f".{CONFIG}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(payload, indent=2))
+    os.replace(tmp, run_dir / CONFIG)
+
+
+def load_config(run_dir: Path) -> tuple[TrainArgs, str]:
+    """The arguments and run name saved in a run folder."""
+    path = run_dir / CONFIG
+    try:
+        payload = json.loads(path.read_text())
+        known = {f.name for f in dataclasses.fields(TrainArgs)}
+        args = TrainArgs(**{k: v for k, v in payload["args"].items() if k in known})
+    except FileNotFoundError:
+        raise CLIError(f"{run_dir} is not a run folder of train.py (no {CONFIG})") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CLIError(f"{path} is unreadable: {exc}") from None
+    return args, payload.get("run_name", run_dir.name)
+
+
+def newest_run(root: Path = RUNS_ROOT) -> Path:
+    """The most recently modified run folder under ``root`` that has a checkpoint (for a bare ``--resume``)."""
+    from .checkpoints import CheckpointManager
+
+    candidates = [d for d in root.glob("*") if (d / CONFIG).is_file() and CheckpointManager(d / CHECKPOINTS).list()]
+    if not candidates:
+        raise CLIError(f"--resume found no run with a checkpoint under {root}/; pass --run-dir")
+    return max(candidates, key=lambda d: (d / CONFIG).stat().st_mtime)
+
+
+@dataclass(frozen=True)
+class PolicyRef:
+    """A trained policy to evaluate: its model file and what it was trained on."""
+
+    label: str
+    method: str
+    model_path: Path
+    task: str
+    trained_on: Scenario
+    max_cycles: int
+    run_dir: Path | None
+
+
+def _method_of(path: Path, override: str) -> str:
+    from .checkpoints import read_model_info
+
+    kwargs = read_model_info(path).get("policy_kwargs", {})
+    if "opponent_graph" in kwargs:
+        found = "cpf-rgr" if kwargs["opponent_graph"] else "transfer"
+        if override != "auto" and override != found:
+            raise CLIError(f"{path} holds a {found} policy, not {override}")
+        return found
+    if override == "auto":
+        raise CLIError(f"cannot tell the method of {path}; pass --method")
+    return override
+
+
+def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> PolicyRef:
+    """A run folder (its final model, else its newest good checkpoint) or a model / checkpoint ``.zip``."""
+    from .checkpoints import CheckpointError, CheckpointManager, read_model_info, read_trainer_state
+
+    path = Path(target)
+    if path.is_dir():
+        args, _ = load_config(path)
+        model = path / MODEL
+        if not model.is_file():
+            latest = CheckpointManager(path / CHECKPOINTS, warn=lambda m: print(m, flush=True)).latest()
+            if latest is None:
+                raise CLIError(f"{path} has neither {MODEL} nor a checkpoint yet")
+            model = latest[0]
+            state = latest[1]
+            trained_on = Scenario.parse(state["scenario"])
+        else:
+            trained_on = stages_of(args)[-1]
+        if task not in ("auto", args.task):
+            raise CLIError(f"{path} was trained on {args.task}, not {task}")
+        found = _method_of(model, method)
+        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path)
+    if not path.is_file():
+        raise CLIError(f"no such run folder or model file: {target}")
+    found = _method_of(path, method)
+    try:
+        state = read_trainer_state(path)
+    except CheckpointError:
+        state = None
+    if state is not None:
+        run_task, trained_on = state["task"], Scenario.parse(state["scenario"])
+        max_cycles = int(state.get("args", {}).get("max_cycles", 50))
+        if task not in ("auto", run_task):
+            raise CLIError(f"{path} was trained on {run_task}, not {task}")
+    else:
+        if task == "auto":
+            raise CLIError(f"{path} was not written by train.py; pass --task (and --agents/--opponents)")
+        run_task, max_cycles = task, 50
+        space = read_model_info(path).get("observation_space")
+        from sb3_rgr import layout
+
+        trained_on = Scenario(*layout.check_space(space))
+    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None)

@@ -1,0 +1,108 @@
+"""Evaluation statistics: MR, SR and EL of a set of test episodes with 95% confidence intervals.
+
+MR and EL use Student-t intervals of the mean; SR uses the Wilson score interval, which stays inside
+[0, 1] and is sensible at SR = 0 % or 100 % where the normal interval collapses to a point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+CONFIDENCE = 0.95
+
+
+def t_quantile(df: int, p: float = 0.5 + CONFIDENCE / 2) -> float:
+    """Quantile ``p`` of Student's t with ``df`` degrees of freedom.
+
+    Exact for ``df`` 1 and 2; a four-term Cornish-Fisher expansion around the normal quantile otherwise
+    (error 4e-3 at df = 3, below 1e-3 from df = 4 on: far below the sampling error it describes).
+    """
+    if df < 1:
+        raise ValueError(f"df must be >= 1, got {df}")
+    if df == 1:
+        return math.tan(math.pi * (p - 0.5))
+    if df == 2:
+        return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
+    z = NormalDist().inv_cdf(p)
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    g4 = (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160
+    return z + g1 / df + g2 / df**2 + g3 / df**3 + g4 / df**4
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95% t interval (``nan`` half-width for fewer than two values)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    mean = float(x.mean())
+    if x.size < 2:
+        return mean, math.nan
+    sem = float(x.std(ddof=1)) / math.sqrt(x.size)
+    return mean, t_quantile(x.size - 1) * sem
+
+
+def wilson(successes: int, n: int) -> tuple[float, float, float]:
+    """Success fraction and its 95% Wilson score interval ``(p, low, high)``."""
+    if n <= 0:
+        return math.nan, math.nan, math.nan
+    z = NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return p, low, high
+
+
+@dataclass(frozen=True)
+class Summary:
+    """The metrics of one policy on one scenario. SR figures are percentages."""
+
+    policy: str
+    method: str
+    task: str
+    scenario: str
+    episodes: int
+    mr: float
+    mr_ci: float
+    sr: float
+    sr_low: float
+    sr_high: float
+    el: float
+    el_ci: float
+    trained_on: str = ""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarize(
+    policy: str,
+    method: str,
+    task: str,
+    scenario: str,
+    returns,
+    lengths,
+    successes,
+    trained_on: str = "",
+) -> Summary:
+    """Summarise per-episode team returns, lengths and success flags."""
+    returns, lengths = np.asarray(returns, np.float64), np.asarray(lengths, np.float64)
+    successes = np.asarray(successes, dtype=bool)
+    if not returns.size == lengths.size == successes.size:
+        raise ValueError("returns, lengths and successes must describe the same episodes")
+    mr, mr_ci = mean_ci(returns)
+    el, el_ci = mean_ci(lengths)
+    sr, low, high = wilson(int(successes.sum()), successes.size)
+    return Summary(
+        policy=policy, method=method, task=task, scenario=scenario, episodes=int(successes.size),
+        mr=mr, mr_ci=mr_ci, sr=100 * sr, sr_low=100 * low, sr_high=100 * high, el=el, el_ci=el_ci,
+        trained_on=trained_on,
+    )

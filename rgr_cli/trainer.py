@@ -1,0 +1,250 @@
+"""The training loop of ``train.py``: curriculum stages, exact budgets, checkpoints, resume, logging.
+
+Each PPO update is one ``model.learn`` call with ``reset_num_timesteps=False``: SB3 collects one rollout and
+trains on it, and between updates this loop checks for non-finite numbers, logs one row (the rollout's
+episode statistics with the losses of training on it), writes checkpoints, ends stages and renders GIFs.
+Budgets are environment steps (one step of one game); a stage whose budget is not a whole number of
+rollouts ends with a shorter rollout, so every stage (and the run) ends on its budget exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from . import runs
+from .checkpoints import CheckpointManager, atomic_write_bytes, model_archive
+from .config import Scenario, TrainArgs, stages_of
+from .guards import check_losses, check_model, check_step
+from .media import record_episode_gif
+from .model import build_model, make_env, resize_rollout, resolve_device
+from .progress import Progress
+from .rollout import model_policy
+from .runlog import RunLogger
+
+
+def stage_budgets(args: TrainArgs) -> list[int]:
+    """Environment steps of each curriculum stage.
+
+    ``--total-timesteps`` is split as evenly as possible in multiples of ``--n-envs`` (every VecEnv step
+    advances all games at once); otherwise every stage gets ``--updates-per-stage`` full rollouts.
+    """
+    n_stages = len(stages_of(args))
+    if args.total_timesteps is not None:
+        quanta = args.total_timesteps // args.n_envs
+        return [(quanta // n_stages + (1 if s < quanta % n_stages else 0)) * args.n_envs for s in range(n_stages)]
+    assert args.updates_per_stage is not None
+    return [args.updates_per_stage * args.n_envs * args.n_steps] * n_stages
+
+
+@dataclass
+class TrainerState:
+    """What a checkpoint records about the run beyond the model (all counts in environment steps)."""
+
+    stage: int = 0
+    steps: int = 0
+    stage_start: int = 0
+    stage_updates: int = 0
+    updates: int = 0
+    stage_done: bool = False
+    elapsed_s: float = 0.0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainerState:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+class _StepCallback(BaseCallback):
+    """Checks every VecEnv step for non-finite observations / rewards and advances the progress bar."""
+
+    def __init__(self, progress: Progress, n_games: int, where: Callable[[], str]):
+        super().__init__()
+        self.progress, self.n_games, self.where = progress, n_games, where
+
+    def _on_step(self) -> bool:
+        check_step(self.locals["new_obs"], np.asarray(self.locals["rewards"]), self.where())
+        self.progress.advance(self.n_games)
+        return True
+
+
+class Trainer:
+    """Runs (or resumes) the training described by ``args`` in ``run_dir``.
+
+    :param args: validated arguments
+    :param run_dir: the run folder (created)
+    :param name: the run name
+    :param resume_from: ``(checkpoint path, trainer state)`` of a resumed run
+    """
+
+    def __init__(self, args: TrainArgs, run_dir: Path, name: str,
+                 resume_from: tuple[Path, dict[str, Any]] | None = None):
+        self.args, self.run_dir, self.name = args, run_dir, name
+        self.stages = stages_of(args)
+        self.budgets = stage_budgets(args)
+        self.device = resolve_device(args.device)
+        self.resume_from = resume_from
+        self.state = TrainerState.from_dict(resume_from[1]) if resume_from else TrainerState()
+        self.checkpoints = CheckpointManager(run_dir / runs.CHECKPOINTS, args.keep_checkpoints, warn=self._say)
+        self.progress = Progress(sum(self.budgets), self.state.steps, enabled=args.progress)
+        self.tracker = None
+        self.model = None
+        self._clock = time.monotonic()
+
+    def _say(self, message: str) -> None:
+        self.progress.write(message)
+
+    def _trainer_state(self, scenario: Scenario) -> dict[str, Any]:
+        self.state.elapsed_s += time.monotonic() - self._clock
+        self._clock = time.monotonic()
+        return {
+            **dataclasses.asdict(self.state), "scenario": str(scenario), "task": self.args.task,
+            "method": self.args.method, "run_name": self.name, "args": dataclasses.asdict(self.args),
+        }
+
+    def _stage_path(self, s: int) -> Path:
+        return self.run_dir / runs.STAGES / f"stage{s + 1}_{self.stages[s]}.zip"
+
+    def _start_tracking(self) -> None:
+        from .tracking import Tracker
+
+        scenario_tags = [str(s) for s in self.stages]
+        tags = [self.args.task, self.args.method, *scenario_tags, f"seed{self.args.seed}"]
+        self.tracker = Tracker(self.run_dir, self.name, dataclasses.asdict(self.args), tags,
+                               self.args.wandb_project, self.args.wandb_entity, resume=self.resume_from is not None)
+        self._say(f"W&B: {self.tracker.mode} ({self.tracker.why})")
+
+    def run(self) -> Path:
+        """Train every remaining stage; return the final model's path (``RUN/model.zip``)."""
+        if self.args.track:
+            self._start_tracking()
+        # Whatever an earlier process logged after the checkpoint (everything, for a fresh run) is dropped.
+        resume_step = self.state.steps + 1 if self.resume_from else 0
+        logger = RunLogger(self.run_dir / runs.TENSORBOARD, self.run_dir / runs.PROGRESS, resume_step)
+        exit_code = 1
+        try:
+            if self.resume_from is not None and self.state.stage_done:
+                # Killed between a stage's last checkpoint and its stage file: that checkpoint is the stage file.
+                stage_file = self._stage_path(self.state.stage)
+                if not stage_file.is_file():
+                    stage_file.parent.mkdir(parents=True, exist_ok=True)
+                    atomic_write_bytes(stage_file, self.resume_from[0].read_bytes())
+            first = self.state.stage + (1 if self.state.stage_done else 0)
+            for s in range(first, len(self.stages)):
+                self._run_stage(s, logger)
+            final = self.run_dir / runs.MODEL
+            atomic_write_bytes(final, self._stage_path(len(self.stages) - 1).read_bytes())
+            exit_code = 0
+            return final
+        finally:
+            self.progress.close()
+            logger.close()
+            if self.tracker is not None:
+                self.tracker.finish(exit_code)
+
+    def _run_stage(self, s: int, logger: RunLogger) -> None:
+        args, scenario, budget = self.args, self.stages[s], self.budgets[s]
+        label = f"stage {s + 1}/{len(self.stages)} {scenario}" if len(self.stages) > 1 else str(scenario)
+        self.progress.set_stage(label)
+        resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
+        seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
+        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend)
+        if resuming:
+            from sb3_rgr.rgr_ppo import RGRPPO
+
+            path = self.resume_from[0]
+            model = RGRPPO.load(path, env=env, device=self.device)
+            model.set_random_seed(seed)
+            self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
+        else:
+            model = build_model(args, env, scenario, seed, self.device)
+            if s > 0:
+                from sb3_rgr.transfer import load_into
+
+                source = self._stage_path(s - 1)
+                load_into(model, source)
+                self._say(f"{label}: initialised from {source}")
+            self.state = dataclasses.replace(self.state, stage=s, stage_start=self.state.steps, stage_updates=0,
+                                             stage_done=False)
+        self.model = model
+        model.set_logger(logger)
+        start, n_agents = self.state.stage_start, scenario.n_agents
+        # SB3 counts agent rows; the logs count environment steps from the start of the run.
+        base_steps, base_rows = self.state.steps, model.num_timesteps
+        logger.to_env_steps = lambda rows: base_steps + (rows - base_rows) // n_agents
+        callback = _StepCallback(self.progress, args.n_envs, lambda: f"at {self.progress.done} env steps ({label})")
+        full_steps = args.n_steps
+
+        while self.state.steps - start < budget:
+            remaining = budget - (self.state.steps - start)
+            n_steps = min(full_steps, remaining // args.n_envs)
+            resize_rollout(model, n_steps)
+            logger.record("curriculum/stage", s + 1)
+            logger.record("curriculum/scenario", str(scenario), exclude="tensorboard")
+            logger.record("time/updates", self.state.updates + 1)
+            t0 = time.monotonic()
+            model.learn(n_steps * model.n_envs, callback=callback, reset_num_timesteps=False, log_interval=None)
+            dt = time.monotonic() - t0
+            where = f"after update {self.state.updates + 1} ({label}, {self.state.steps + n_steps * args.n_envs} "\
+                    "env steps)"
+            check_losses(logger.name_to_value, where)
+            check_model(model, where)
+            self.state.steps += n_steps * args.n_envs
+            self.state.updates += 1
+            self.state.stage_updates += 1
+            logger.record("time/env_steps_per_s", n_steps * args.n_envs / dt)
+            # One row per update: this rollout's episode statistics with the losses of training on it.
+            model.dump_logs()
+            success = self._rolling_success(model)
+            self.progress.set_success(success)
+            finished = self.state.steps - start >= budget
+            if (args.stage_until_success is not None and success is not None
+                    and len(model.ep_success_buffer) == model.ep_success_buffer.maxlen
+                    and success >= args.stage_until_success):
+                self._say(f"{label}: success rate {100 * success:.1f}% >= {100 * args.stage_until_success:.1f}% "
+                          f"after {self.state.stage_updates} updates; next stage")
+                finished = True
+            if finished:
+                resize_rollout(model, full_steps)
+                self.state.stage_done = True
+                self.state.history.append({
+                    "stage": s + 1, "scenario": str(scenario), "updates": self.state.stage_updates,
+                    "env_steps": self.state.steps - start, "success_rate": success,
+                })
+            if finished or self.state.updates % args.checkpoint_every == 0:
+                self._checkpoint(model, scenario)
+            if self.tracker is not None and args.gif_every and self.state.updates % args.gif_every == 0:
+                self._log_gif(model, scenario)
+            if finished:
+                break
+        stage_file = self._stage_path(s)
+        stage_file.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(stage_file, model_archive(model, self._trainer_state(scenario)))
+        env.close()
+
+    @staticmethod
+    def _rolling_success(model) -> float | None:
+        buffer = model.ep_success_buffer
+        return float(np.mean(buffer)) if buffer else None
+
+    def _checkpoint(self, model, scenario: Scenario) -> None:
+        path = self.checkpoints.save(model, self._trainer_state(scenario))
+        self.progress.report(f" | saved {path.name}")
+
+    def _log_gif(self, model, scenario: Scenario) -> None:
+        args = self.args
+        path = self.run_dir / runs.MEDIA / f"update{self.state.updates:07d}_{scenario}.gif"
+        record_episode_gif(
+            lambda mode: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles,
+                                  render_mode=mode),
+            model_policy(model), scenario.n_agents, path,
+        )
+        self.tracker.log_gif(path, self.state.steps)

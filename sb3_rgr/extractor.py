@@ -1,0 +1,148 @@
+"""The CPF-RGR features extractor (and its TRANSFER ablation) for Stable-Baselines3."""
+
+from __future__ import annotations
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from sb3_rgr import layout
+from sb3_rgr.modules import (
+    AgentGraphReasoning,
+    OpponentGraphReasoning,
+    OpponentLSTM,
+    StatePredictor,
+    TeamCommunication,
+    mlp,
+    neighbour_matrix,
+    self_as_entity,
+)
+
+
+def check_team_rows(team: th.Tensor, n_agents: int) -> None:
+    """Raise unless the rows are whole teams: ``R`` a multiple of ``N`` and every group of ``N``
+    consecutive rows sharing one team key.
+
+    :param team: ``(R, 2)`` the ``team`` observation
+    :param n_agents: ``N``
+    """
+    rows = team.shape[0]
+    hint = (
+        "The communication step needs every (env, step) team whole and contiguous, so a minibatch that "
+        "mixes teams cannot be used. Train with RGRPPO, whose team rollout buffer (TeamDictRolloutBuffer) "
+        "samples whole teams; plain SB3 PPO with its stock DictRolloutBuffer shuffles agent rows and mixes "
+        "teams. For predict(), pass the observations of whole teams (all N rows of a VecEnv step)."
+    )
+    if rows % n_agents != 0:
+        raise ValueError(f"RGRExtractor got {rows} rows, not a multiple of the team size N={n_agents}. {hint}")
+    keys = team.reshape(rows // n_agents, n_agents, team.shape[-1])
+    if bool((keys != keys[:, :1]).any()):
+        raise ValueError(
+            f"RGRExtractor got a minibatch that mixes teams: some group of N={n_agents} consecutive rows does "
+            f"not share one team key. {hint}"
+        )
+
+
+class RGRExtractor(BaseFeaturesExtractor):
+    """Relational graph reasoning plus K-hop team communication, per agent row.
+
+    The observation must follow :mod:`sb3_rgr.layout`; the weights never depend on the team size ``N``
+    or the number of opponents ``M``, which are read from the tensor shapes at every call, so one model
+    runs on any scenario. Rows must arrive as whole teams (``N`` consecutive rows per team, which the
+    ``team`` key proves); otherwise a ``ValueError`` is raised.
+
+    With ``opponent_graph=True`` (CPF-RGR): agent graph reasoning ``h^a``, opponent relation graph
+    ``H_opp``, state prediction, LSTM ``h^r`` and fusion ``m = FC([h^a, h^r])``. With
+    ``opponent_graph=False`` (the TRANSFER baseline): ``m = FC(h^a)`` and no prediction. Both end with
+    the interaction module ``h^c`` and output ``[m, h^c]`` (``features_dim = 2 * hidden_dim``).
+
+    :param observation_space: a Dict space of the entity layout
+    :param hidden_dim: ``d``, the size of every latent
+    :param n_heads: heads of the team attention (must divide ``hidden_dim``)
+    :param n_hops: ``K``, communication hops
+    :param comm_range: communication radius in world units (``None``: every teammate is heard)
+    :param opponent_graph: ``True`` for CPF-RGR, ``False`` for TRANSFER
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        hidden_dim: int = 32,
+        n_heads: int = 1,
+        n_hops: int = 3,
+        comm_range: float | None = None,
+        opponent_graph: bool = True,
+    ):
+        layout.check_space(observation_space)
+        super().__init__(observation_space, features_dim=2 * hidden_dim)
+        self_dim = observation_space[layout.SELF].shape[0]
+        entity_dim = observation_space[layout.OPPONENTS].shape[1]
+        self.entity_dim = entity_dim
+        self.hidden_dim = hidden_dim
+        self.comm_range = comm_range
+        self.opponent_graph = opponent_graph
+
+        self.agent_graph = AgentGraphReasoning(self_dim, entity_dim, hidden_dim)
+        if opponent_graph:
+            self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim)
+            self.predictor = StatePredictor(hidden_dim)
+            self.opponent_lstm = OpponentLSTM(hidden_dim)
+        fusion_in = self.agent_graph.output_dim + (hidden_dim if opponent_graph else 0)
+        self.fusion = mlp(fusion_in, hidden_dim)
+        self.communication = TeamCommunication(hidden_dim, n_heads=n_heads, n_hops=n_hops)
+
+    def reset_parameters(self) -> None:
+        """The extractor's own initialisation: PyTorch's defaults for every layer and a zero output
+        layer for the state predictor. :class:`~sb3_rgr.policies.RGRPolicy` calls it after SB3's
+        orthogonal initialisation, which would otherwise overwrite every Linear here."""
+        for module in self.modules():
+            if isinstance(module, (nn.Linear, nn.LSTM)):
+                module.reset_parameters()
+        if self.opponent_graph:
+            self.predictor.reset_parameters()
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        """
+        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...
+        :return: ``[m, h^c]`` of shape ``(R, 2 d)``
+        """
+        return self.forward_with_predictions(observations)[0]
+
+    def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        :param observations: the layout's keys with ``R = B * N`` rows, teams contiguous
+        :return: features ``(R, 2 d)`` and the predicted next opponent positions ``(R, M, 2)`` in each
+            agent's frame at ``t`` (``None`` without the opponent graph)
+        """
+        self_obs = observations[layout.SELF]
+        allies = observations[layout.ALLIES]
+        allies_mask = observations[layout.ALLIES_MASK]
+        opponents_mask = observations[layout.OPPONENTS_MASK]
+        rows, n_allies = allies.shape[:2]
+        n_agents = n_allies + 1
+        check_team_rows(observations[layout.TEAM], n_agents)
+        # Dead and absent rows are zeroed so that nothing downstream can depend on their content.
+        opponents = th.where(opponents_mask[..., None] > 0, observations[layout.OPPONENTS], 0.0)
+        allies = th.where(allies_mask[..., None] > 0, allies, 0.0)
+
+        h_a = self.agent_graph(self_obs, opponents, opponents_mask)
+        predictions = None
+        if self.opponent_graph:
+            agents = th.cat([self_as_entity(self_obs, self.entity_dim)[:, None], allies], dim=1)
+            agents_mask = th.cat([th.ones_like(allies_mask[:, :1]), allies_mask], dim=1)
+            h_opp = self.relation_graph(agents, agents_mask, opponents, opponents_mask)
+            predictions = self.predictor(h_opp, opponents)
+            h_r = self.opponent_lstm(h_opp, opponents_mask)
+            m = self.fusion(th.cat([h_a, h_r], dim=-1))
+        else:
+            m = self.fusion(h_a)
+
+        n_teams = rows // n_agents
+        neighbours = neighbour_matrix(
+            allies_mask.reshape(n_teams, n_agents, n_allies),
+            self_obs[:, :2].reshape(n_teams, n_agents, 2),
+            self.comm_range,
+        )
+        h_c = self.communication(m.reshape(n_teams, n_agents, -1), neighbours).reshape(rows, -1)
+        return th.cat([m, h_c], dim=-1), predictions

@@ -1,0 +1,7 @@
+"""Policy aliases of RGRPPO (sb3-contrib style)."""
+
+from sb3_rgr.policies import MultiInputRGRPolicy, RGRPolicy
+
+MultiInputPolicy = MultiInputRGRPolicy
+
+__all__ = ["MultiInputPolicy", "RGRPolicy"]

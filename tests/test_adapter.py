@@ -1,0 +1,103 @@
+"""The flat-observation adapter on mpe2's simple_tag: layout, scripted opponents, SuperSuit + RGRPPO."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from pettingzoo.test import parallel_api_test
+
+from sb3_rgr import layout
+from sb3_rgr.adapters import FlatLayout, FlatLayoutAdapter, flee_policy, simple_tag_adapter, supersuit_vec_env
+from sb3_rgr.rgr_ppo import RGRPPO
+
+th.set_num_threads(1)
+
+
+def world(adapter: FlatLayoutAdapter):
+    return adapter.env.unwrapped.world
+
+
+def test_simple_tag_observations_follow_the_layout():
+    adapter = simple_tag_adapter(num_good=2, num_adversaries=3, num_obstacles=2)
+    assert adapter.possible_agents == ["adversary_0", "adversary_1", "adversary_2"]
+    assert adapter.others == ["agent_0", "agent_1"]
+    assert layout.check_space(adapter.observation_space("adversary_0")) == (3, 2)
+    obs, _ = adapter.reset(seed=3)
+    for _ in range(4):  # move, so that velocities are nonzero
+        obs, *_ = adapter.step({a: 2 for a in adapter.agents})
+    agents = {a.name: a for a in world(adapter).agents}
+    teams = {tuple(o[layout.TEAM]) for o in obs.values()}
+    assert len(teams) == 1 and next(iter(teams))[1] == 4.0
+    for i in range(3):
+        me = agents[f"adversary_{i}"]
+        o = obs[f"adversary_{i}"]
+        np.testing.assert_allclose(o[layout.SELF], np.r_[me.state.p_pos, me.state.p_vel], atol=1e-6)
+        mates = [agents[f"adversary_{j}"] for j in range(3) if j != i]
+        np.testing.assert_allclose(o[layout.ALLIES][:, :2], [m.state.p_pos - me.state.p_pos for m in mates], atol=1e-6)
+        assert np.all(o[layout.ALLIES][:, 2:] == 0)  # simple_tag does not show adversary velocities
+        prey = [agents[f"agent_{g}"] for g in range(2)]
+        prey_rel = [p.state.p_pos - me.state.p_pos for p in prey]
+        np.testing.assert_allclose(o[layout.OPPONENTS][:, :2], prey_rel, atol=1e-6)
+        np.testing.assert_allclose(o[layout.OPPONENTS][:, 2:], [p.state.p_vel for p in prey], atol=1e-6)
+        assert np.all(o[layout.OPPONENTS_MASK] == 1) and np.all(o[layout.ALLIES_MASK] == 1)
+        assert adapter.observation_space(f"adversary_{i}").contains(o)
+
+
+def test_the_other_team_is_driven_inside_and_time_limits_are_flagged():
+    adapter = simple_tag_adapter(max_cycles=5)
+    adapter.reset(seed=0)
+    prey = world(adapter).agents[-1]
+    start = prey.state.p_pos.copy()
+    for _ in range(5):
+        obs, rewards, terms, truncs, infos = adapter.step({a: 0 for a in adapter.agents})
+        assert set(obs) == set(rewards) == set(adapter.possible_agents)
+    assert not np.allclose(prey.state.p_pos, start)
+    assert all(truncs.values()) and all(info["TimeLimit.truncated"] for info in infos.values())
+    assert adapter.agents == []
+
+
+def test_flee_policy_runs_from_the_nearest_adversary():
+    act = flee_policy(num_good=1, num_adversaries=2, num_obstacles=0)
+    # good agent at the origin; adversaries at +x (near) and -y (far): flee toward -x
+    obs = np.array([0, 0, 0, 0, 0.3, 0.0, 0.0, -1.5, 0, 0], dtype=np.float32)
+    assert act("agent_0", obs, np.random.default_rng()) == 1
+    # near the +y wall with a far adversary below: the wall wins
+    obs = np.array([0, 0, 0, 0.95, 0.0, -1.8, 0.0, -1.9, 0, 0], dtype=np.float32)
+    assert act("agent_0", obs, np.random.default_rng()) == 3
+
+
+def test_pettingzoo_parallel_api():
+    parallel_api_test(simple_tag_adapter(max_cycles=10, prey="random"), num_cycles=30)
+
+
+def test_flat_layout_validation():
+    with pytest.raises(ValueError, match="velocity entry"):
+        FlatLayout(self_pos=0, self_vel=None, allies_pos=[2], allies_vel=[], opponents_pos=[4], opponents_vel=[None])
+    with pytest.raises(ValueError, match="at least one opponent"):
+        FlatLayout(self_pos=0, self_vel=None, allies_pos=[], allies_vel=[], opponents_pos=[], opponents_vel=[])
+    from mpe2 import simple_tag_v3
+
+    flat = FlatLayout(self_pos=2, self_vel=0, allies_pos=[], allies_vel=[], opponents_pos=[8], opponents_vel=[None])
+    with pytest.raises(ValueError, match="2 learners but the layout declares a team of 1"):
+        FlatLayoutAdapter(simple_tag_v3.parallel_env(), ["adversary_0", "adversary_1"], flat)
+
+
+def test_supersuit_vec_env_trains_with_rgrppo_and_seeds_without_env_seed():
+    venv = supersuit_vec_env(simple_tag_adapter(max_cycles=10), n_envs=2)
+    with pytest.raises(AttributeError):
+        venv.seed(0)  # SuperSuit's trap: ConcatVecEnv has no seed()
+    obs = venv.reset()
+    assert obs[layout.OPPONENTS].shape == (6, 1, 4)
+    keys = obs[layout.TEAM][:, 0].reshape(2, 3)
+    assert np.all(keys == keys[:, :1]) and keys[0, 0] != keys[1, 0]  # unseeded copies still differ
+
+    params = []
+    for _ in range(2):
+        env = supersuit_vec_env(simple_tag_adapter(max_cycles=10), n_envs=2)
+        model = RGRPPO("RGRPolicy", env, n_steps=10, batch_size=15, n_epochs=2, seed=5, device="cpu",
+                       policy_kwargs=dict(hidden_dim=8))
+        model.learn(2 * 60)
+        assert "train/pred_loss" in model.logger.name_to_value and len(model.ep_info_buffer) > 0
+        params.append(th.cat([p.detach().flatten() for p in model.policy.parameters()]))
+    assert th.equal(params[0], params[1])

@@ -1,0 +1,114 @@
+"""train.py -> checkpoint -> evaluate.py round trips on both tasks, and evaluate.py's tables, GIF and plots."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--total-timesteps", "64", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1",
+        "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0"]
+
+
+def _run(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env.update({"WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"})
+    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=300)
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    made = {
+        "pp-cpf": ["--task", "predator-prey", "--method", "cpf-rgr", "--agents", "3", "--opponents", "2"],
+        "pp-transfer": ["--task", "predator-prey", "--method", "transfer", "--agents", "3", "--opponents", "2"],
+        "da-cpf": ["--task", "defender-attacker", "--method", "cpf-rgr", "--backend", "supersuit"],
+    }
+    for name, args in made.items():
+        _run("train.py", *args, *TINY, "--run-dir", str(root / name))
+    return root
+
+
+def _rows(path: Path) -> list[dict]:
+    return json.loads(path.read_text())
+
+
+def test_round_trip_predator_prey_table_one(runs, tmp_path):
+    result = _run("evaluate.py", str(runs / "pp-cpf"), "--episodes", "7", "--n-envs", "3", "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "results.json")
+    assert [(r["policy"], r["scenario"], r["episodes"]) for r in rows] == [
+        ("CPF-RGR", "3v2", 7), ("Greedy (scripted)", "3v2", 7), ("Random", "3v2", 7)
+    ]
+    assert all(0 <= r["sr_low"] <= r["sr"] <= r["sr_high"] <= 100 and 1 <= r["el"] <= 8 for r in rows)
+    table = (tmp_path / "results.md").read_text()
+    assert "| N^a=3, N^o=2 | CPF-RGR" in table and "Success Rate % (SR) [95% CI]" in table
+    assert table.strip() in result.stdout
+    assert (tmp_path / "results.csv").read_text().count("\n") == 4
+
+
+def test_round_trip_defender_attacker_on_another_team_size(runs, tmp_path):
+    checkpoint = max((runs / "da-cpf" / "checkpoints").glob("ckpt_*.zip"))
+    _run("evaluate.py", str(checkpoint), "--agents", "3", "--opponents", "4", "--episodes", "5",
+         "--no-references", "--out-dir", str(tmp_path))
+    (row,) = _rows(tmp_path / "results.json")
+    assert (row["task"], row["method"], row["scenario"], row["trained_on"], row["episodes"]) == (
+        "defender-attacker", "cpf-rgr", "3v4", "2v3", 5
+    )
+
+
+def test_generalize_puts_methods_side_by_side(runs, tmp_path):
+    _run("evaluate.py", str(runs / "pp-cpf"), str(runs / "pp-transfer"), "--generalize", "--episodes", "3",
+         "--n-envs", "3", "--no-references", "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "generalization.json")
+    scenarios = ["3v1", "3v2", "3v3", "3v4", "2v2", "4v2"]
+    assert sorted((r["scenario"], r["policy"]) for r in rows) == sorted(
+        (s, p) for s in scenarios for p in ("CPF-RGR", "TRANSFER")
+    )
+    lines = (tmp_path / "generalization.md").read_text().splitlines()
+    assert "CPF-RGR (trained 3v2) SR %" in lines[2] and "TRANSFER (trained 3v2) SR %" in lines[2]
+    assert [line.split("|")[1].strip() for line in lines[4:]] == [
+        "2 vs. 2", "3 vs. 1", "3 vs. 2", "3 vs. 3", "3 vs. 4", "4 vs. 2"
+    ]
+    assert (tmp_path / "generalization.png").stat().st_size > 10_000
+
+
+def test_render_gif_and_plot_curves(runs, tmp_path):
+    import imageio.v3 as iio
+
+    gif = tmp_path / "episode.gif"
+    _run("evaluate.py", str(runs / "pp-cpf"), str(runs / "pp-transfer"), "--episodes", "0", "--render", str(gif),
+         "--plot", "--out-dir", str(tmp_path))
+    frames = iio.imread(gif)
+    assert frames.ndim == 4 and frames.shape[0] > 2 and frames.shape[-1] == 3
+    assert (frames[0] != frames[-1]).any(), "the agents must move between the first and last frame"
+    assert (tmp_path / "training_curves.png").stat().st_size > 10_000
+
+
+def test_reference_teams_alone(tmp_path):
+    _run("evaluate.py", "--task", "defender-attacker", "--episodes", "4", "--out-dir", str(tmp_path))
+    assert [r["policy"] for r in _rows(tmp_path / "results.json")] == ["Greedy (scripted)", "Random"]
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--episodes", "-1", "--task", "predator-prey"], "--episodes must be >= 0, got -1"),
+    (["does/not/exist"], "no such run folder or model file: does/not/exist"),
+    ([], "give a run directory or model file"),
+])
+def test_bad_values_exit_with_one_line(args, reason):
+    result = _run("evaluate.py", *args, check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and reason in lines[0], result.stderr
+
+
+def test_wrong_task_for_a_run_is_refused(runs):
+    result = _run("evaluate.py", str(runs / "pp-cpf"), "--task", "defender-attacker", "--episodes", "1", check=False)
+    assert result.returncode == 2 and "was trained on predator-prey, not defender-attacker" in result.stderr

@@ -1,0 +1,226 @@
+"""train.py as a user runs it: subprocesses with tiny budgets (plus one in-process non-finite check)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch as th
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rgr_cli.config import TrainArgs  # noqa: E402
+
+th.set_num_threads(1)
+
+TINY = ["--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1", "--n-minibatches", "2",
+        "--max-cycles", "20", "--eval-episodes", "0"]
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env.update({"WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", **extra})
+    return env
+
+
+def train(*args: str, timeout: float = 240, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "train.py", *args], cwd=ROOT, env=_env(**env), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def trainer_state(path: Path) -> dict:
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("rgr_trainer.json"))
+
+
+def model_data(path: Path) -> dict:
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data, params, _ = load_from_zip_file(path, device="cpu")
+    return {"data": data, "policy": params["policy"]}
+
+
+def test_help_lists_every_option():
+    result = train("--help")
+    assert result.returncode == 0, result.stderr
+    for f in dataclasses.fields(TrainArgs):
+        assert f"--{f.name.replace('_', '-')}" in result.stdout, f.name
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--task", "tag"], "invalid choice 'tag' for argument '--task'"),
+    (["--agents", "0"], "--agents must be >= 1, got 0"),
+    (["--total-timesteps", "-64"], "--total-timesteps must be > 0, got -64"),
+    (["--total-timesteps", "100", "--n-envs", "8"], "must be a multiple of --n-envs"),
+    (["--curriculum", "5v2,big"], "write it as AGENTSvOPPONENTS"),
+])
+def test_bad_values_exit_with_one_line(args, reason):
+    result = train(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and reason in lines[0], result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_import_does_not_pull_in_wandb():
+    code = "import sys, train, evaluate; assert 'wandb' not in sys.modules and 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, env=_env(), timeout=60)
+
+
+def test_curriculum_stage_two_starts_from_stage_one_weights(tmp_path):
+    run = tmp_path / "cur"
+    result = train("--curriculum", "2v1,3v2", "--total-timesteps", "64", "--learning-rate", "1e-4",
+                   "--run-dir", str(run), "--seed", "3", *TINY)
+    assert result.returncode == 0, result.stderr
+    assert f"stage 2/2 3v2: initialised from {run / 'stages' / 'stage1_2v1.zip'}" in result.stdout
+    stage1 = model_data(run / "stages" / "stage1_2v1.zip")["policy"]
+    final = model_data(run / "model.zip")
+    stage2 = final["policy"]
+    assert final["data"]["observation_space"]["allies"].shape == (2, 4)  # built for 3 agents
+    assert final["data"]["num_timesteps"] == 32 * 3 and trainer_state(run / "model.zip")["steps"] == 64
+    from rgr_cli.config import Scenario
+    from rgr_cli.model import build_model, make_env
+
+    args = TrainArgs(n_envs=4, n_steps=8, hidden_dim=16, n_hops=1, n_minibatches=2)
+    fresh = build_model(args, make_env("predator-prey", Scenario(3, 2), 4, 0, 20), Scenario(3, 2), 1003,
+                        "cpu").policy.state_dict()
+    # Four updates of lr 1e-4 Adam move no weight by more than ~2e-3; a fresh init differs by far more.
+    moved = max((stage2[k] - stage1[k]).abs().max().item() for k in stage1)
+    apart = max((stage2[k] - fresh[k]).abs().max().item() for k in stage1)
+    assert 0 < moved < 0.01 < apart
+
+
+def _wait_for(predicate, proc: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert proc.poll() is None, f"trainer ended before it could be killed:\n{proc.communicate()[1]}"
+        assert time.monotonic() < deadline, "no checkpoint appeared in time"
+        time.sleep(0.05)
+
+
+def test_sigkill_then_resume_reaches_the_exact_target(tmp_path):
+    run = tmp_path / "killed"
+    total = 1000  # 31 rollouts of 32 env steps, then one of 8
+    cmd = [sys.executable, "train.py", "--total-timesteps", str(total), "--run-dir", str(run),
+           "--checkpoint-every", "2", *TINY]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: len(list((run / "checkpoints").glob("ckpt_*.zip"))) >= 2, proc, 120)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+        proc.stdout.close()
+        proc.stderr.close()
+    killed_at = max(trainer_state(p)["steps"] for p in (run / "checkpoints").glob("ckpt_*.zip"))
+    assert 0 < killed_at < total
+    result = train("--run-dir", str(run), "--resume")
+    assert result.returncode == 0, result.stderr
+    assert "resumed 5v2 from" in result.stdout
+    state = trainer_state(run / "model.zip")
+    assert state["steps"] == total and state["stage_done"]
+    assert model_data(run / "model.zip")["data"]["num_timesteps"] == total * 5
+    from rgr_cli.runlog import read_progress_csv
+
+    steps = read_progress_csv(run / "progress.csv")["env_steps"]
+    assert steps == sorted(set(steps)) and steps[-1] == total, "each env step is logged once"
+    assert all(b - a == 32 for a, b in zip(steps[:-1], steps[1:-1], strict=False)) and steps[-1] - steps[-2] == 8
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    run = tmp_path / "corrupt"
+    assert train("--total-timesteps", "64", "--run-dir", str(run), "--keep-checkpoints", "1", *TINY).returncode == 0
+    (checkpoint,) = (run / "checkpoints").glob("ckpt_*.zip")
+    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
+    result = train("--run-dir", str(run), "--resume")
+    assert result.returncode == 2
+    assert str(checkpoint) in result.stderr and "unusable" in result.stderr and "Traceback" not in result.stderr
+    again = train("--total-timesteps", "64", "--run-dir", str(run), *TINY)
+    assert again.returncode == 2 and "pass --resume" in again.stderr
+
+
+def _processes_with(marker: str) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if marker.encode() in (entry / "environ").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_track_offline_writes_a_run_and_leaves_no_process(tmp_path):
+    run = tmp_path / "tracked"
+    marker = f"RGR_TEST_{uuid.uuid4().hex}"
+    result = train("--total-timesteps", "64", "--run-dir", str(run), "--track", "--gif-every", "1", *TINY,
+                   WANDB_MODE="offline", RGR_TEST_MARKER=marker)
+    assert result.returncode == 0, result.stderr
+    assert "W&B: offline" in result.stdout
+    (offline,) = (run / "wandb").glob("offline-run-*")
+    assert list(offline.glob("run-*.wandb")) and (run / "wandb_id.txt").read_text() in offline.name
+    assert list((run / "media").glob("update*.gif"))
+    time.sleep(0.5)
+    assert _processes_with(marker) == [], "a W&B service process outlived train.py"
+
+
+def test_non_finite_observation_stops_training(tmp_path, monkeypatch):
+    import numpy as np
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from rgr_cli import trainer as trainer_module
+    from rgr_cli.guards import NonFiniteError
+
+    class PoisonAfter(VecEnvWrapper):
+        def __init__(self, venv, steps):
+            super().__init__(venv)
+            self.left = steps
+
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            self.left -= 1
+            if self.left <= 0:
+                obs["opponents"][0, 0, 0] = np.nan
+            return obs, rewards, dones, infos
+
+    real = trainer_module.make_env
+    monkeypatch.setattr(trainer_module, "make_env", lambda *a, **k: PoisonAfter(real(*a, **k), 20))
+    args = TrainArgs(total_timesteps=256, n_envs=4, n_steps=8, hidden_dim=16, n_hops=1, n_minibatches=2,
+                     checkpoint_every=1, eval_episodes=0, progress=False, device="cpu")
+    run = tmp_path / "nan"
+    trainer = trainer_module.Trainer(args, run, "nan")
+    with pytest.raises(NonFiniteError, match=r"non-finite observation\.opponents from the environment at 76 env"):
+        trainer.run()
+    assert sorted(trainer_state(p)["steps"] for p in (run / "checkpoints").glob("*.zip")) == [32, 64]
+
+
+def test_wandb_goes_offline_without_a_login(tmp_path, monkeypatch):
+    from rgr_cli import tracking
+
+    for key in ("WANDB_MODE", "WANDB_API_KEY", "WANDB_BASE_URL"):
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("NETRC", str(tmp_path / ".netrc"))
+    assert tracking.choose_mode()[0] == "offline"
+    (tmp_path / ".netrc").write_text("machine api.wandb.ai login user password secret\n")
+    (tmp_path / ".netrc").chmod(0o600)
+    monkeypatch.setattr(tracking, "reachable", lambda host, timeout=3.0: False)
+    mode, why = tracking.choose_mode()
+    assert mode == "offline" and "unreachable" in why
+    monkeypatch.setattr(tracking, "reachable", lambda host, timeout=3.0: True)
+    assert tracking.choose_mode()[0] == "online"
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    assert tracking.choose_mode()[0] == "disabled"
