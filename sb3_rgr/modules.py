@@ -173,12 +173,16 @@ class OpponentLSTM(nn.Module):
     """Opponent-level representation ``h^r_i``: an LSTM over the alive opponents' rows.
 
     Alive rows are moved to the front in index order (a stable sort on the mask) and the whole batch
-    goes through one ``nn.LSTM`` call; since an LSTM is causal, the output at the last alive row is
-    exactly the encoding of the alive rows alone, whatever the padding behind it. It is zero when no
-    opponent is alive.
+    goes through one ``nn.LSTM`` call, cut to the longest alive sequence of the batch; since an LSTM is
+    causal, the output at the last alive row is exactly the encoding of the alive rows alone, whatever
+    the padding behind it. It is zero when no opponent is alive.
 
     :param hidden_dim: ``d`` (input and state size)
     """
+
+    # oneDNN's CPU LSTM is the fastest for small batches but falls off a cliff beyond a few thousand
+    # sequences (cache), where PyTorch's native kernel is up to 1.5x faster forward + backward.
+    ONEDNN_MAX_ROWS = 4096
 
     def __init__(self, hidden_dim: int):
         super().__init__()
@@ -191,10 +195,19 @@ class OpponentLSTM(nn.Module):
         :return: ``(R, d)``
         """
         alive = opponents_mask.bool()
-        order = th.argsort((~alive).to(th.int8), dim=1, stable=True)
-        packed = th.gather(h_opp, 1, order[..., None].expand_as(h_opp))
-        out, _ = self.lstm(packed)
         n_alive = alive.sum(dim=1)
+        longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
+        order = th.argsort((~alive).to(th.int8), dim=1, stable=True)[:, :longest]
+        packed = th.gather(h_opp, 1, order[..., None].expand(-1, -1, h_opp.shape[-1]))
+        if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
+            out, _ = self.lstm(packed)
+        else:
+            # Only the oneDNN switch is flipped (torch.backends.mkldnn.flags would also reset TF32 flags).
+            previous = th.backends.mkldnn.set_flags(_enabled=False, _fp32_precision=None)[0]
+            try:
+                out, _ = self.lstm(packed)
+            finally:
+                th.backends.mkldnn.set_flags(_enabled=previous, _fp32_precision=None)
         last = (n_alive - 1).clamp(min=0)
         h_r = out[th.arange(out.shape[0], device=out.device), last]
         return h_r * (n_alive > 0)[:, None]

@@ -204,3 +204,13 @@ def test_communication_validates_sizes():
         TeamCommunication(10, n_heads=4)
     with pytest.raises(ValueError, match="n_hops"):
         TeamCommunication(8, n_hops=0)
+
+
+def test_lstm_large_batches_take_the_native_kernel_with_the_same_result():
+    module = OpponentLSTM(D)
+    h = th.randn(OpponentLSTM.ONEDNN_MAX_ROWS + 4, 3, D)
+    mask = (th.rand(h.shape[0], 3) < 0.7).float()
+    big = module(h, mask)
+    small = th.cat([module(h[i : i + 2048], mask[i : i + 2048]) for i in range(0, len(h), 2048)])
+    assert th.allclose(big, small, atol=1e-5)
+    assert th.backends.mkldnn.enabled
