@@ -58,7 +58,9 @@ class RGRExtractor(BaseFeaturesExtractor):
     the interaction module ``h^c`` and output ``[m, h^c]`` (``features_dim = 2 * hidden_dim``).
 
     :param observation_space: a Dict space of the entity layout
-    :param hidden_dim: ``d``, the size of every latent
+    :param hidden_dim: ``d``, the size of every latent but the LSTM's
+    :param lstm_dim: state size of the opponent LSTM, ``h^r`` (``None``: ``d // 2``; the LSTM is the
+        costliest module per unit of width, and one summary of M opponents needs less than d)
     :param n_heads: heads of the team attention (must divide ``hidden_dim``)
     :param n_hops: ``K``, communication hops
     :param comm_range: communication radius in world units (``None``: every teammate is heard)
@@ -69,6 +71,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         self,
         observation_space: spaces.Dict,
         hidden_dim: int = 32,
+        lstm_dim: int | None = None,
         n_heads: int = 1,
         n_hops: int = 3,
         comm_range: float | None = None,
@@ -87,8 +90,9 @@ class RGRExtractor(BaseFeaturesExtractor):
         if opponent_graph:
             self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim)
             self.predictor = StatePredictor(hidden_dim)
-            self.opponent_lstm = OpponentLSTM(hidden_dim)
-        fusion_in = self.agent_graph.output_dim + (hidden_dim if opponent_graph else 0)
+            self.lstm_dim = max(hidden_dim // 2, 1) if lstm_dim is None else lstm_dim
+            self.opponent_lstm = OpponentLSTM(hidden_dim, self.lstm_dim)
+        fusion_in = self.agent_graph.output_dim + (self.lstm_dim if opponent_graph else 0)
         self.fusion = mlp(fusion_in, hidden_dim)
         self.communication = TeamCommunication(hidden_dim, n_heads=n_heads, n_hops=n_hops)
 

@@ -26,9 +26,18 @@ def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tens
     :param mask: same shape as ``scores`` (or broadcastable), nonzero where the entry is valid
     :param dim: dimension to normalise over
     """
+    # Written out rather than th.softmax: PyTorch's CPU softmax over a short last axis (2 to 20 entities
+    # here) is 3-6x slower than these few element-wise kernels, forward and backward.
     mask = mask.bool()
+    if bool(mask.all()):
+        shifted = scores - scores.amax(dim=dim, keepdim=True).detach()
+        weights = shifted.exp()
+        return weights / weights.sum(dim=dim, keepdim=True)
+    mask = mask.expand_as(scores)
     scores = scores.masked_fill(~mask, th.finfo(scores.dtype).min)
-    return th.softmax(scores, dim=dim) * mask
+    shifted = scores - scores.amax(dim=dim, keepdim=True).detach()
+    weights = shifted.exp() * mask
+    return weights / weights.sum(dim=dim, keepdim=True).clamp_min(th.finfo(scores.dtype).tiny)
 
 
 def self_as_entity(self_obs: th.Tensor, entity_dim: int) -> th.Tensor:
@@ -107,8 +116,8 @@ class OpponentGraphReasoning(nn.Module):
         self.agent_encoder = mlp(entity_dim, hidden_dim)
         self.opponent_encoder = mlp(entity_dim, hidden_dim)
         self.message = nn.Linear(hidden_dim, hidden_dim, bias=False)
-        self.target_score = nn.Linear(hidden_dim, 1, bias=False)
-        self.source_score = nn.Linear(hidden_dim, 1, bias=False)
+        # GAT's attention vector a = [a_t; a_s] as one map to (target term, source term).
+        self.pair_score = nn.Linear(hidden_dim, 2, bias=False)
         self.negative_slope = negative_slope
 
     def forward(
@@ -125,11 +134,13 @@ class OpponentGraphReasoning(nn.Module):
         :param opponents_mask: ``(R, M)``
         :return: ``H^i_opp`` of shape ``(R, M, d)``
         """
-        z_opp = self.opponent_encoder(opponents)
-        z_src = th.cat([self.agent_encoder(agents), z_opp], dim=1)
+        n_agents = agents.shape[1]
+        z_src = th.cat([self.agent_encoder(agents), self.opponent_encoder(opponents)], dim=1)  # (R, N + M, d)
         src_mask = th.cat([agents_mask, opponents_mask], dim=1)
-        # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M).
-        scores = self.target_score(z_opp) + self.source_score(z_src).transpose(1, 2)
+        # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M); the opponents
+        # are the last M sources, so one small matmul gives both terms.
+        terms = self.pair_score(z_src)  # (R, N + M, 2)
+        scores = terms[:, n_agents:, :1] + terms[:, None, :, 1]
         scores = F.leaky_relu(scores, self.negative_slope)
         weights = masked_softmax(scores, src_mask[:, None, :])
         # sum_k a_jk W z_k = W (sum_k a_jk z_k): the linear map runs on M rows instead of N + M.
@@ -177,28 +188,32 @@ class OpponentLSTM(nn.Module):
     causal, the output at the last alive row is exactly the encoding of the alive rows alone, whatever
     the padding behind it. It is zero when no opponent is alive.
 
-    :param hidden_dim: ``d`` (input and state size)
+    :param hidden_dim: ``d``, the input size
+    :param state_dim: the LSTM's state size, that of ``h^r`` (``d`` when ``None``)
     """
 
     # oneDNN's CPU LSTM is the fastest for small batches but falls off a cliff beyond a few thousand
     # sequences (cache), where PyTorch's native kernel is up to 1.5x faster forward + backward.
     ONEDNN_MAX_ROWS = 4096
 
-    def __init__(self, hidden_dim: int):
+    def __init__(self, hidden_dim: int, state_dim: int | None = None):
         super().__init__()
-        self.lstm = nn.LSTM(hidden_dim, hidden_dim, batch_first=True)
+        self.lstm = nn.LSTM(hidden_dim, hidden_dim if state_dim is None else state_dim, batch_first=True)
 
     def forward(self, h_opp: th.Tensor, opponents_mask: th.Tensor) -> th.Tensor:
         """
         :param h_opp: ``(R, M, d)``
         :param opponents_mask: ``(R, M)``
-        :return: ``(R, d)``
+        :return: ``(R, state_dim)``
         """
         alive = opponents_mask.bool()
         n_alive = alive.sum(dim=1)
-        longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
-        order = th.argsort((~alive).to(th.int8), dim=1, stable=True)[:, :longest]
-        packed = th.gather(h_opp, 1, order[..., None].expand(-1, -1, h_opp.shape[-1]))
+        if bool(alive.all()):
+            packed = h_opp  # nothing to compact: every opponent alive
+        else:
+            longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
+            order = th.argsort((~alive).to(th.int8), dim=1, stable=True)[:, :longest]
+            packed = th.gather(h_opp, 1, order[..., None].expand(-1, -1, h_opp.shape[-1]))
         if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
             out, _ = self.lstm(packed)
         else:
@@ -244,17 +259,21 @@ class TeamCommunication(nn.Module):
         """
         batch, n, dim = m.shape
         heads = self.n_heads
+        scale = 1.0 / math.sqrt(dim // heads)
         h = m
-        # One head needs no head axis: (B, N, d) goes straight into the fused attention kernel.
+        # Attention is written out with masked_softmax: the fused kernel's softmax over N teammates is the
+        # slow short-axis CPU softmax. One head needs no head axis.
         mask = neighbours if heads == 1 else neighbours[:, None]
         for _ in range(self.n_hops):
             qkv = self.qkv(h)
             if heads == 1:
                 q, k, v = qkv.chunk(3, dim=-1)
-                h = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
             else:
                 q, k, v = qkv.view(batch, n, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
-                h = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(batch, n, dim)
+            weights = masked_softmax((q @ k.transpose(-1, -2)) * scale, mask)
+            h = weights @ v
+            if heads != 1:
+                h = h.transpose(1, 2).reshape(batch, n, dim)
             h = th.relu(h)
         return h
 

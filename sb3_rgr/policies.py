@@ -13,7 +13,7 @@ from torch import nn
 from sb3_rgr import layout
 from sb3_rgr.extractor import RGRExtractor
 
-EXTRACTOR_KEYS = ("hidden_dim", "n_heads", "n_hops", "comm_range", "opponent_graph")
+EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph")
 
 
 class RGRPolicy(ActorCriticPolicy):
@@ -39,6 +39,7 @@ class RGRPolicy(ActorCriticPolicy):
     :param activation_fn: activation of those MLPs
     :param ortho_init: SB3's orthogonal init of the MLP and heads (the extractor keeps its own)
     :param hidden_dim: extractor latent size ``d``
+    :param lstm_dim: state size of the opponent LSTM (``None``: ``d // 2``)
     :param n_heads: team attention heads
     :param n_hops: communication hops ``K``
     :param comm_range: communication radius (``None``: unlimited)
@@ -47,6 +48,8 @@ class RGRPolicy(ActorCriticPolicy):
     :param features_extractor_kwargs: further extractor arguments (not the five above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
         predictions come from the actor's extractor
+    :param optimizer_class: the optimizer
+    :param optimizer_kwargs: its arguments (``None`` with Adam: ``eps=1e-5`` as in SB3, and the fused kernel)
     :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
 
@@ -59,6 +62,7 @@ class RGRPolicy(ActorCriticPolicy):
         activation_fn: type[nn.Module] = nn.Tanh,
         ortho_init: bool = True,
         hidden_dim: int = 32,
+        lstm_dim: int | None = None,
         n_heads: int = 1,
         n_hops: int = 3,
         comm_range: float | None = None,
@@ -66,15 +70,25 @@ class RGRPolicy(ActorCriticPolicy):
         features_extractor_class: type[RGRExtractor] = RGRExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         share_features_extractor: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
     ):
         layout.check_space(observation_space)
+        if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
+            # SB3's Adam default plus the fused kernel: the for-loop Adam costs 5x more per step on CPU.
+            optimizer_kwargs = {"eps": 1e-5, "fused": True}
         features_extractor_kwargs = dict(features_extractor_kwargs or {})
         clash = sorted(set(features_extractor_kwargs) & set(EXTRACTOR_KEYS))
         if clash:
             raise ValueError(f"pass {clash} as RGRPolicy arguments (policy_kwargs), not in features_extractor_kwargs")
         self.extractor_sizes = dict(
-            hidden_dim=hidden_dim, n_heads=n_heads, n_hops=n_hops, comm_range=comm_range, opponent_graph=opponent_graph
+            hidden_dim=hidden_dim,
+            lstm_dim=lstm_dim,
+            n_heads=n_heads,
+            n_hops=n_hops,
+            comm_range=comm_range,
+            opponent_graph=opponent_graph,
         )
         if net_arch is None:
             net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
@@ -88,6 +102,8 @@ class RGRPolicy(ActorCriticPolicy):
             features_extractor_class=features_extractor_class,
             features_extractor_kwargs={**features_extractor_kwargs, **self.extractor_sizes},
             share_features_extractor=share_features_extractor,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
             **kwargs,
         )
 

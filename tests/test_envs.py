@@ -101,7 +101,7 @@ def test_native_and_supersuit_trajectories_match(task):
 def test_truncation_and_terminal_observation():
     venv = envs.make_vec_env("predator-prey", 2, seed=0, max_cycles=7)
     obs = venv.reset()
-    for step in range(7):
+    for _ in range(7):
         prev = obs
         obs, _, dones, infos = venv.step(np.zeros(venv.num_envs, dtype=np.int64))
     assert dones.all()
@@ -241,7 +241,10 @@ def test_greedy_team_succeeds_and_random_team_mostly_fails(task):
         rng = np.random.default_rng(0)
         obs, results = venv.reset(), []
         while len(results) < 64:
-            a = scripted.greedy_actions(obs, task) if policy == "greedy" else scripted.random_actions(venv.num_envs, rng)
+            if policy == "greedy":
+                a = scripted.greedy_actions(obs, task)
+            else:
+                a = scripted.random_actions(venv.num_envs, rng)
             obs, _, dones, infos = venv.step(a)
             n = venv.observation_space[layout.ALLIES].shape[0] + 1
             results += [infos[i]["is_success"] for i in np.flatnonzero(dones)[::n]]

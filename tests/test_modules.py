@@ -101,7 +101,8 @@ def test_opponent_graph_relation_weights_are_gat_style():
     agents, opponents = th.randn(1, 2, 4), th.randn(1, 2, 4)
     z_src = th.cat([module.agent_encoder(agents), module.opponent_encoder(opponents)], dim=1)[0]
     z_opp = z_src[2:]
-    e = module.target_score(z_opp) + module.source_score(z_src).T
+    a_t, a_s = module.pair_score.weight
+    e = (z_opp @ a_t)[:, None] + (z_src @ a_s)[None, :]
     a = th.softmax(th.nn.functional.leaky_relu(e, 0.2), dim=1)
     expected = th.relu(module.message(a @ z_src))
     assert th.allclose(module(agents, th.ones(1, 2), opponents, th.ones(1, 2))[0], expected, atol=1e-6)
