@@ -163,10 +163,20 @@ class CheckpointManager:
                 old.path.unlink(missing_ok=True)
         return path
 
+    def remove_stale_temporaries(self) -> None:
+        """Delete the temporary files of writers that were killed mid-write (their process is gone)."""
+        if not self.folder.is_dir():
+            return
+        for entry in self.folder.glob(".ckpt_*.tmp-*"):
+            pid = entry.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+                entry.unlink(missing_ok=True)
+
     def latest(self) -> tuple[Path, dict[str, Any]] | None:
         """The newest checkpoint that passes :func:`read_trainer_state`, falling back past broken ones
         (each one said through ``warn``). ``None`` when there is none at all; :class:`CheckpointError` when
         every checkpoint on disk is broken."""
+        self.remove_stale_temporaries()
         candidates = self.list()
         errors: list[CheckpointError] = []
         for info in reversed(candidates):

@@ -60,8 +60,8 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2 with a budget that fits in about half an hour of one CPU
-    core, then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
+    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 20 minutes of one CPU
+    core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
 
@@ -77,7 +77,7 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 1_500_000
+    total_timesteps: int | None = 1_600_000
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
@@ -105,9 +105,9 @@ class TrainArgs:
     resume: bool = False
     """Continue the run in --run-dir (or the newest matching run under runs/) from its newest good checkpoint."""
 
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     """Adam learning rate."""
-    n_minibatches: int = 4
+    n_minibatches: int = 16
     """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
     n_epochs: int = 4
     """PPO epochs per update."""

@@ -52,7 +52,7 @@ def resolve_device(device: str) -> str:
 
 def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str):
     """A fresh RGRPPO for ``env`` with the run's PPO and architecture options."""
-    from sb3_rgr.rgr_ppo import RGRPPO
+    from sb3_rgr import RGRPPO
 
     return RGRPPO(
         "RGRPolicy", env, learning_rate=args.learning_rate, n_steps=args.n_steps,
@@ -78,8 +78,7 @@ def resize_rollout(model, n_steps: int) -> None:
 
 def load_for_eval(path: Path, env, device: str):
     """The policy saved in ``path`` in a model built for ``env``'s team size (size-agnostic load)."""
-    from sb3_rgr import layout
-    from sb3_rgr.rgr_ppo import RGRPPO
+    from sb3_rgr import RGRPPO, layout
 
     n_agents = layout.team_size(env.observation_space)
     try:

@@ -20,7 +20,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from . import runs
-from .checkpoints import CheckpointManager, atomic_write_bytes, model_archive
+from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
 from .config import Scenario, TrainArgs, stages_of
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
@@ -158,16 +158,19 @@ class Trainer:
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
         env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend)
         if resuming:
-            from sb3_rgr.rgr_ppo import RGRPPO
+            from sb3_rgr import RGRPPO
 
             path = self.resume_from[0]
-            model = RGRPPO.load(path, env=env, device=self.device)
+            try:
+                model = RGRPPO.load(path, env=env, device=self.device)
+            except Exception as exc:  # whatever SB3 / torch raise on a bad archive, name the file
+                raise CheckpointError(path, f"RGRPPO.load failed: {type(exc).__name__}: {exc}") from exc
             model.set_random_seed(seed)
             self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
         else:
             model = build_model(args, env, scenario, seed, self.device)
             if s > 0:
-                from sb3_rgr.transfer import load_into
+                from sb3_rgr import load_into
 
                 source = self._stage_path(s - 1)
                 load_into(model, source)

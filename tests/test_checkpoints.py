@@ -51,12 +51,20 @@ def test_save_is_loadable_and_prunes(tmp_path, model):
     path, state = manager.latest()
     assert path == paths[-1] and state["steps"] == 24 and state["format"] == 1
     assert not list(tmp_path.glob(".*tmp*")), "temporary files must not survive a save"
-    from sb3_rgr.rgr_ppo import RGRPPO
+    from sb3_rgr import RGRPPO
 
     loaded = RGRPPO.load(path, device="cpu")
     for (k, a), b in zip(model.policy.state_dict().items(), loaded.policy.state_dict().values(), strict=True):
         assert th.equal(a, b), k
     assert loaded.policy.optimizer.state_dict()["param_groups"][0]["lr"] == TINY.learning_rate
+
+
+def test_stale_temporary_of_a_killed_writer_is_removed(tmp_path, model):
+    manager = CheckpointManager(tmp_path, warn=pytest.fail)
+    manager.save(model, _state(8))
+    stale = tmp_path / ".ckpt_s00_000000000016.zip.tmp-999999999"
+    stale.write_bytes(b"half a checkpoint")
+    assert manager.latest()[1]["steps"] == 8 and not stale.exists()
 
 
 def test_truncated_newest_falls_back_to_previous(tmp_path, model):

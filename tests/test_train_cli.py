@@ -224,3 +224,27 @@ def test_wandb_goes_offline_without_a_login(tmp_path, monkeypatch):
     assert tracking.choose_mode()[0] == "online"
     monkeypatch.setenv("WANDB_MODE", "disabled")
     assert tracking.choose_mode()[0] == "disabled"
+
+
+def test_preset_sets_defaults_and_options_override_it():
+    from rgr_cli.parsing import parse_train
+
+    args = parse_train(["--preset", "paper-predator-prey", "--updates-per-stage", "2"]).args
+    assert (args.curriculum, args.n_envs, args.n_steps, args.n_minibatches) == ("5v2,7v3,10v4,15v5,20v6", 128, 128, 32)
+    assert (args.total_timesteps, args.updates_per_stage, args.learning_rate) == (None, 2, 1e-4)
+    assert parse_train(["--preset", "paper-defender-attacker"]).args.curriculum == "2v3,3v5,5v8,7v10,10v15"
+
+
+def test_resume_keeps_the_saved_run_and_refuses_structural_changes(tmp_path):
+    from rgr_cli import runs
+    from rgr_cli.errors import CLIError
+    from rgr_cli.parsing import parse_train
+
+    saved = TrainArgs(task="defender-attacker", agents=3, opponents=5, total_timesteps=640, n_envs=8)
+    runs.save_config(tmp_path, saved, "da-run")
+    invocation = parse_train(["--run-dir", str(tmp_path), "--resume", "--checkpoint-every", "3"])
+    assert invocation.resume and invocation.name == "da-run" and invocation.run_dir == tmp_path
+    args = invocation.args
+    assert (args.task, args.agents, args.checkpoint_every) == ("defender-attacker", 3, 3)
+    with pytest.raises(CLIError, match="--agents cannot change on --resume"):
+        parse_train(["--run-dir", str(tmp_path), "--resume", "--agents", "4"])
