@@ -60,7 +60,7 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 20 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 23 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
@@ -77,7 +77,7 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 1_600_000
+    total_timesteps: int | None = 2_000_000
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
