@@ -131,6 +131,8 @@ class TrainArgs:
     """Sign of the intrinsic reward: -1 rewards accurate prediction, +1 rewards surprise (cpf-rgr only)."""
     hidden_dim: int = 64
     """Width of the entity encoders, attention and heads."""
+    lstm_dim: int | None = None
+    """State size of the opponent LSTM (cpf-rgr only; None: hidden-dim // 2)."""
     n_heads: int = 1
     """Attention heads of the communication transformer."""
     n_hops: int = 3
@@ -187,7 +189,7 @@ PRESETS: dict[str, dict] = {
 # Options that define what is trained; a resumed run must keep them.
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
-    "hidden_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
+    "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
 )
 
 
@@ -261,6 +263,7 @@ def validate_train(args: TrainArgs) -> None:
     for name in ("ent_coef", "vf_coef", "pred_coef", "beta"):
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     _require(args.intrinsic_sign in (-1.0, 1.0), f"--intrinsic-sign must be -1 or 1, got {args.intrinsic_sign}")
+    _require(args.lstm_dim is None or args.lstm_dim >= 1, f"--lstm-dim must be >= 1, got {args.lstm_dim}")
     if args.comm_range is not None:
         _finite("comm-range", args.comm_range)
         _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")

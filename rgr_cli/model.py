@@ -29,8 +29,8 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
 def policy_kwargs(args: TrainArgs) -> dict:
     """The size-independent architecture of the method (what ``load_into`` needs to match)."""
     return dict(
-        hidden_dim=args.hidden_dim, n_heads=args.n_heads, n_hops=args.n_hops, comm_range=args.comm_range,
-        opponent_graph=args.method == "cpf-rgr",
+        hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
+        comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr",
     )
 
 
