@@ -4,7 +4,9 @@ Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
 
 ``self``            ``(F_s,)``       the agent's own state; ``self[:2]`` is its position in the world
                                      frame (any fixed origin), ``self[2:4]`` its velocity.
-``allies``          ``(N - 1, F_e)`` the teammates, ``[:, :2]`` positions relative to the agent.
+``allies``          ``(N - 1, F_e)`` the teammates in agent-index order with the agent itself left out
+                                     (agent ``i``'s row ``c`` is agent ``c + (c >= i)``), ``[:, :2]``
+                                     positions relative to the agent.
 ``allies_mask``     ``(N - 1,)``     1.0 for a present teammate, 0.0 for an absent (padded) one.
 ``opponents``       ``(M, F_e)``     the opponents, ``[:, :2]`` positions relative to the agent.
 ``opponents_mask``  ``(M,)``         1.0 for an alive opponent; dead ones are masked, their rows zero.
