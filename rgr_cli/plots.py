@@ -78,12 +78,7 @@ def plot_training_curves(run_dirs: Sequence[Path], labels: Sequence[str], path: 
         ax.set_title(title)
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_generalization(summaries: Sequence[Summary], path: str | os.PathLike) -> Path:
@@ -113,6 +108,13 @@ def plot_generalization(summaries: Sequence[Summary], path: str | os.PathLike) -
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    """Write ``fig`` to a PNG at ``path`` (parents created) and close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
