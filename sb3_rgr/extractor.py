@@ -44,6 +44,13 @@ def check_team_rows(team: th.Tensor, n_agents: int) -> None:
         )
 
 
+def _zero_absent(rows: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """Rows ``(R, K, F)`` with those of absent entities (``mask`` ``(R, K)`` zero) set to zero."""
+    if bool((mask > 0).all()):
+        return rows
+    return th.where(mask[..., None] > 0, rows, 0.0)
+
+
 class RGRExtractor(BaseFeaturesExtractor):
     """Relational graph reasoning plus K-hop team communication, per agent row.
 
@@ -127,8 +134,8 @@ class RGRExtractor(BaseFeaturesExtractor):
         n_agents = n_allies + 1
         check_team_rows(observations[layout.TEAM], n_agents)
         # Dead and absent rows are zeroed so that nothing downstream can depend on their content.
-        opponents = th.where(opponents_mask[..., None] > 0, observations[layout.OPPONENTS], 0.0)
-        allies = th.where(allies_mask[..., None] > 0, allies, 0.0)
+        opponents = _zero_absent(observations[layout.OPPONENTS], opponents_mask)
+        allies = _zero_absent(allies, allies_mask)
 
         h_a = self.agent_graph(self_obs, opponents, opponents_mask)
         predictions = None

@@ -6,11 +6,13 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_rgr import layout
+from sb3_rgr.distributions import FastCategoricalDistribution
 from sb3_rgr.extractor import RGRExtractor
 
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph")
@@ -113,6 +115,9 @@ class RGRPolicy(ActorCriticPolicy):
         return self.extractor_sizes["opponent_graph"]
 
     def _build(self, lr_schedule: Schedule) -> None:
+        if type(self.action_dist) is CategoricalDistribution:
+            # Same action net and values, without torch's slow short-axis softmax (see distributions.py).
+            self.action_dist = FastCategoricalDistribution(self.action_dist.action_dim)
         super()._build(lr_schedule)
         if self.ortho_init:
             self.pi_features_extractor.reset_parameters()
