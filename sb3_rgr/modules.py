@@ -208,7 +208,8 @@ class OpponentLSTM(nn.Module):
         """
         alive = opponents_mask.bool()
         n_alive = alive.sum(dim=1)
-        if bool(alive.all()):
+        all_alive = bool(alive.all())
+        if all_alive:
             packed = h_opp  # nothing to compact: every opponent alive
         else:
             longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
@@ -223,6 +224,8 @@ class OpponentLSTM(nn.Module):
                 out, _ = self.lstm(packed)
             finally:
                 th.backends.mkldnn.set_flags(_enabled=previous, _fp32_precision=None)
+        if all_alive:
+            return out[:, -1]
         last = (n_alive - 1).clamp(min=0)
         h_r = out[th.arange(out.shape[0], device=out.device), last]
         return h_r * (n_alive > 0)[:, None]
