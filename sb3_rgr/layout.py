@@ -21,7 +21,6 @@ The team size ``N`` is ``allies.shape[0] + 1`` and the number of opponents ``M``
 from __future__ import annotations
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
 
 SELF = "self"
@@ -93,7 +92,3 @@ def prediction_targets(obs: dict, next_obs: dict) -> tuple:
     mask = obs[OPPONENTS_MASK] * next_obs[OPPONENTS_MASK]
     return targets, mask
 
-
-def as_tensor_dict(obs: dict, device: th.device | str = "cpu") -> dict[str, th.Tensor]:
-    """Numpy observation dict to float tensors on ``device``."""
-    return {k: th.as_tensor(v, device=device) for k, v in obs.items()}
