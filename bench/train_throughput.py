@@ -4,12 +4,12 @@ Not a test. One torch thread. Every training measurement runs in its own subproc
 resident memory is its own. Prints a Markdown table:
 
 * training agent-steps/s (one rollout of ``n_steps`` x ``n_envs`` plus one PPO update, 4 epochs of 32
-  minibatches) on pp 5v2 and pp 20v6, with the ratio to the MlpPolicy baseline of the same run; the
+  minibatches; the median of ``--iterations`` such iterations after a warm-up one) on pp 5v2 and pp 20v6, with the ratio to the MlpPolicy baseline of the same run; the
   baseline trains on a flattened view (every key but ``team`` concatenated) of the same native VecEnv;
 * peak resident memory of each such process;
 * forward + backward cost per agent row of the CPF-RGR policy at a fixed row batch as the team grows.
 
-Usage: ``python bench/train_throughput.py [--quick]``
+Usage: ``python bench/train_throughput.py [--quick] [--iterations 3]``
 """
 
 from __future__ import annotations
@@ -64,8 +64,9 @@ def rgr_kwargs(hidden_dim: int | None) -> dict:
     return {} if hidden_dim is None else {"hidden_dim": hidden_dim}
 
 
-def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim: int | None) -> dict:
-    """One rollout + one update; runs inside the measuring subprocess."""
+def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim: int | None, repeats: int) -> dict:
+    """Iterations of one rollout + one update, after a warm-up one; the median iteration counts (this
+    VM's speed wanders by 10-20 % from one second to the next). Runs inside the measuring subprocess."""
     from stable_baselines3 import PPO
 
     from envs import make_vec_env
@@ -84,9 +85,12 @@ def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim
             policy_kwargs=dict(rgr_kwargs(hidden_dim), opponent_graph=method == "cpf-rgr"),
         )
     model.learn(n_steps * env.num_envs)  # warm-up iteration (allocations, first reset)
-    start = time.perf_counter()
-    model.learn(n_steps * env.num_envs, reset_num_timesteps=False)
-    elapsed = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        model.learn(n_steps * env.num_envs, reset_num_timesteps=False)
+        times.append(time.perf_counter() - start)
+    elapsed = float(np.median(times))
     buffer = model.rollout_buffer
     buffer_bytes = sum(v.nbytes for v in vars(buffer).values() if isinstance(v, np.ndarray))
     if hasattr(buffer, "observations") and isinstance(buffer.observations, dict):
@@ -144,13 +148,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="16 envs x 16 steps instead of 128 x 128")
     parser.add_argument("--hidden-dim", type=int, default=None, help="RGRPolicy hidden_dim (default: the policy's)")
+    parser.add_argument("--iterations", type=int, default=3, help="timed iterations per method (median reported)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     n_envs, n_steps = (16, 16) if args.quick else (128, 128)
 
     if args.child:
         method, scenario = args.child.split(":")
-        print(json.dumps(train_once(method, scenario, n_envs, n_steps, args.hidden_dim)))
+        print(json.dumps(train_once(method, scenario, n_envs, n_steps, args.hidden_dim, args.iterations)))
         return
 
     from sb3_rgr.policies import RGRPolicy
@@ -160,7 +165,7 @@ def main() -> None:
     for scenario in ("pp5v2", "pp20v6"):
         for method in METHODS:
             cmd = [sys.executable, __file__, "--child", f"{method}:{scenario}"]
-            cmd += ["--quick"] if args.quick else []
+            cmd += ["--iterations", str(args.iterations)] + (["--quick"] if args.quick else [])
             cmd += [] if args.hidden_dim is None else ["--hidden-dim", str(args.hidden_dim)]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
             results[method, scenario] = json.loads(out.strip().splitlines()[-1])
@@ -170,9 +175,12 @@ def main() -> None:
 
     print(f"machine: {platform.platform()}, {cpu_name()}, torch {th.__version__}, 1 torch thread")
     sizes = RGRPolicy(layout.make_space(5, 2), spaces.Discrete(5), lambda _: 1e-4, **rgr_kwargs(args.hidden_dim))
-    print(f"rollout: {n_envs} envs x {n_steps} steps, update: 4 epochs x 32 minibatches")
+    print(
+        f"rollout: {n_envs} envs x {n_steps} steps, update: 4 epochs x 32 minibatches; "
+        f"median of {args.iterations} iterations after a warm-up one"
+    )
     print(f"RGRPolicy sizes: {sizes.extractor_sizes}, net_arch {sizes.net_arch}\n")
-    print("| scenario | method | agent-steps/s | vs MlpPolicy | iteration s | peak RSS MiB | buffer MiB |")
+    print("| scenario | method | agent-steps/s | vs MlpPolicy | median iteration s | peak RSS MiB | buffer MiB |")
     print("|---|---|---|---|---|---|---|")
     for scenario in ("pp5v2", "pp20v6"):
         base = results["mlp", scenario]["steps_per_s"]

@@ -120,6 +120,22 @@ class OpponentGraphReasoning(nn.Module):
         self.pair_score = nn.Linear(hidden_dim, 2, bias=False)
         self.negative_slope = negative_slope
 
+    def _encode_sources(self, agents: th.Tensor, opponents: th.Tensor) -> th.Tensor:
+        """``[f_1(agents), f_2(opponents)]`` before the ReLU, as one matrix product.
+
+        The rows ``[x, 1, 0, 0]`` (agents) and ``[0, 0, x, 1]`` (opponents) against the stacked
+        ``[W_1^T; b_1; W_2^T; b_2]`` give both encoders at once, so the largest tensor of the module,
+        ``(R, N + M, d)``, is written once instead of twice and then concatenated (forward) and its
+        gradient is not split (backward). The two ``nn.Linear`` keep their parameters.
+        """
+        f_1, f_2 = self.agent_encoder[0], self.opponent_encoder[0]
+        weight = th.cat([f_1.weight.t(), f_1.bias[None], f_2.weight.t(), f_2.bias[None]])  # (2 F_e + 2, d)
+        width = agents.shape[-1] + 1
+        agent_rows = F.pad(F.pad(agents, (0, 1), value=1.0), (0, width))
+        opponent_rows = F.pad(F.pad(opponents, (0, 1), value=1.0), (width, 0))
+        block = th.cat([agent_rows, opponent_rows], dim=1)  # (R, N + M, 2 F_e + 2)
+        return block @ weight
+
     def forward(
         self,
         agents: th.Tensor,
@@ -135,7 +151,7 @@ class OpponentGraphReasoning(nn.Module):
         :return: ``H^i_opp`` of shape ``(R, M, d)``
         """
         n_agents = agents.shape[1]
-        z_src = th.cat([self.agent_encoder(agents), self.opponent_encoder(opponents)], dim=1)  # (R, N + M, d)
+        z_src = th.relu(self._encode_sources(agents, opponents))  # (R, N + M, d)
         src_mask = th.cat([agents_mask, opponents_mask], dim=1)
         # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M); the opponents
         # are the last M sources, so one small matmul gives both terms.
@@ -212,9 +228,13 @@ class OpponentLSTM(nn.Module):
         if all_alive:
             packed = h_opp  # nothing to compact: every opponent alive
         else:
+            rows, n_slots, dim = h_opp.shape
             longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
             order = th.argsort((~alive).to(th.int8), dim=1, stable=True)[:, :longest]
-            packed = th.gather(h_opp, 1, order[..., None].expand(-1, -1, h_opp.shape[-1]))
+            # Whole d-rows picked by flat index: 3x cheaper than an element-wise gather (and its scatter
+            # backward) with the index expanded over d.
+            order = order + n_slots * th.arange(rows, device=order.device)[:, None]
+            packed = h_opp.reshape(rows * n_slots, dim).index_select(0, order.reshape(-1)).view(rows, longest, dim)
         if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
             out, _ = self.lstm(packed)
         else:

@@ -111,10 +111,29 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         # SB3's buffers draw from the global numpy generator, which set_random_seed seeds.
         teams = np.random.permutation(n_rows // self.n_agents)  # noqa: NPY002
         teams_per_batch = batch_size // self.n_agents
-        members = np.arange(self.n_agents)
         for start in range(0, len(teams), teams_per_batch):
-            rows = (teams[start : start + teams_per_batch, None] * self.n_agents + members).ravel()
-            yield self._get_samples(rows)
+            yield self._get_team_samples(teams[start : start + teams_per_batch])
+
+    def _get_team_samples(self, teams: np.ndarray) -> TeamDictRolloutBufferSamples:
+        """The rows of whole teams, in team order: each array is gathered as ``(teams, N * F)`` blocks and
+        handed to torch without the second copy of SB3's ``to_torch`` (together ~3x cheaper than a
+        per-row gather plus a copy)."""
+
+        def take(array: np.ndarray, dtype: type | None = None) -> th.Tensor:
+            blocks = array.reshape(array.shape[0] // self.n_agents, -1)[teams]
+            rows = blocks.reshape(len(teams) * self.n_agents, *array.shape[1:])
+            return th.from_numpy(rows if dtype is None else rows.astype(dtype, copy=False)).to(self.device)
+
+        return TeamDictRolloutBufferSamples(
+            observations={key: take(obs) for key, obs in self.observations.items()},
+            actions=take(self.actions, np.float32),
+            old_values=take(self.values).flatten(),
+            old_log_prob=take(self.log_probs).flatten(),
+            advantages=take(self.advantages).flatten(),
+            returns=take(self.returns).flatten(),
+            pred_targets=take(self.pred_targets),
+            pred_mask=take(self.pred_mask),
+        )
 
     def _get_samples(  # type: ignore[override]
         self,

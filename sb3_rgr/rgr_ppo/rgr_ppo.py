@@ -210,7 +210,8 @@ class RGRPPO(PPO):
         callback.on_rollout_start()
 
         while n_steps < n_rollout_steps:
-            with th.no_grad():
+            # inference_mode: the outputs only go to numpy, and it spares the per-op autograd bookkeeping
+            with th.inference_mode():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 actions, values, log_probs, predictions = self.policy.forward_with_predictions(obs_tensor)
             actions = actions.cpu().numpy()
