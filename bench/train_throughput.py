@@ -4,8 +4,9 @@ Not a test. One torch thread. Every training measurement runs in its own subproc
 resident memory is its own. Prints a Markdown table:
 
 * training agent-steps/s (one rollout of ``n_steps`` x ``n_envs`` plus one PPO update, 4 epochs of 32
-  minibatches; the median of ``--iterations`` such iterations after a warm-up one) on pp 5v2 and pp 20v6, with the ratio to the MlpPolicy baseline of the same run; the
-  baseline trains on a flattened view (every key but ``team`` concatenated) of the same native VecEnv;
+  minibatches; the median of ``--iterations`` such iterations after a warm-up one) on pp 5v2 and pp 20v6,
+  with the ratio to the MlpPolicy baseline of the same run; the baseline trains on a flattened view (every
+  key but ``team`` concatenated) of the same native VecEnv;
 * peak resident memory of each such process;
 * forward + backward cost per agent row of the CPF-RGR policy at a fixed row batch as the team grows.
 
