@@ -94,6 +94,21 @@ def test_minibatches_are_whole_teams_covering_the_rollout():
         tiny_model(env, batch_size=10)
 
 
+def test_team_block_gather_matches_the_row_gather():
+    model = tiny_model(pp_env(n_envs=4))
+    collect(model)
+    buffer = model.rollout_buffer
+    next(buffer.get(6))  # flattens the arrays
+    teams = np.array([5, 0, 31, 7])
+    rows = (teams[:, None] * 3 + np.arange(3)).ravel()
+    fast, slow = buffer._get_team_samples(teams), buffer._get_samples(rows)
+    for name in fast._fields:
+        got, want = getattr(fast, name), getattr(slow, name)
+        pairs = [(got[k], want[k]) for k in want] if isinstance(want, dict) else [(got, want)]
+        for a, b in pairs:
+            assert a.dtype == b.dtype and a.shape == b.shape and th.equal(a, b), name
+
+
 def test_plain_ppo_with_the_stock_buffer_fails_on_its_first_minibatch():
     model = PPO(RGRPolicy, pp_env(n_envs=4), n_steps=8, batch_size=12, seed=0, device="cpu", policy_kwargs=TINY)
     with pytest.raises(ValueError, match="mixes teams.*TeamDictRolloutBuffer"):
