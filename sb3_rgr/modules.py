@@ -14,6 +14,8 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_rgr import kernels
+
 
 def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tensor:
     """Softmax of ``scores`` over ``dim`` restricted to ``mask``.
@@ -284,6 +286,13 @@ class TeamCommunication(nn.Module):
         heads = self.n_heads
         scale = 1.0 / math.sqrt(dim // heads)
         h = m
+        fused = heads == 1 and m.device.type == "cpu" and m.dtype in (th.float32, th.float64)
+        if fused and kernels.team_attention_ops() is not None:
+            # One compiled loop over the teams per hop (sb3_rgr/kernels): the same maths, ~10 % of an update.
+            mask = None if bool(neighbours.all()) else neighbours.bool().contiguous()
+            for _ in range(self.n_hops):
+                h = kernels.TeamAttentionHop.apply(self.qkv(h), mask, scale)
+            return h
         # Attention is written out with masked_softmax: the fused kernel's softmax over N teammates is the
         # slow short-axis CPU softmax. One head needs no head axis.
         mask = neighbours if heads == 1 else neighbours[:, None]
