@@ -141,7 +141,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         predictions = None
         if self.opponent_graph:
             agents = th.cat([self_as_entity(self_obs, self.entity_dim)[:, None], allies], dim=1)
-            agents_mask = th.cat([th.ones_like(allies_mask[:, :1]), allies_mask], dim=1)
+            agents_mask = th.cat([allies_mask.new_ones(rows, 1), allies_mask], dim=1)  # (R, N), also for N = 1
             h_opp = self.relation_graph(agents, agents_mask, opponents, opponents_mask)
             predictions = self.predictor(h_opp, opponents)
             h_r = self.opponent_lstm(h_opp, opponents_mask)

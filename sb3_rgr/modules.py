@@ -155,6 +155,14 @@ class OpponentGraphReasoning(nn.Module):
         n_agents = agents.shape[1]
         z_src = th.relu(self._encode_sources(agents, opponents))  # (R, N + M, d)
         src_mask = th.cat([agents_mask, opponents_mask], dim=1)
+        if kernels.usable(z_src):
+            # Scores, softmax and aggregation in one compiled loop over the rows (sb3_rgr/kernels).
+            present = src_mask.bool()
+            mask = None if bool(present.all()) else present.contiguous()
+            aggregated = kernels.PairAttention.apply(
+                z_src, self.pair_score.weight, mask, opponents.shape[1], self.negative_slope
+            )
+            return th.relu(self.message(aggregated))
         # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M); the opponents
         # are the last M sources, so one small matmul gives both terms.
         terms = self.pair_score(z_src)  # (R, N + M, 2)
@@ -286,8 +294,7 @@ class TeamCommunication(nn.Module):
         heads = self.n_heads
         scale = 1.0 / math.sqrt(dim // heads)
         h = m
-        fused = heads == 1 and m.device.type == "cpu" and m.dtype in (th.float32, th.float64)
-        if fused and kernels.team_attention_ops() is not None:
+        if heads == 1 and kernels.usable(m):
             # One compiled loop over the teams per hop (sb3_rgr/kernels): the same maths, ~10 % of an update.
             mask = None if bool(neighbours.all()) else neighbours.bool().contiguous()
             for _ in range(self.n_hops):

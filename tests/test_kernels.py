@@ -1,4 +1,4 @@
-"""The fused team-attention kernel against the plain PyTorch path it replaces."""
+"""The fused CPU kernels against the plain PyTorch paths they replace."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import math
 
 import pytest
 import torch as th
+from torch.nn import functional as F
 
 from sb3_rgr import kernels
-from sb3_rgr.modules import TeamCommunication, masked_softmax
+from sb3_rgr.modules import OpponentGraphReasoning, TeamCommunication, masked_softmax
 
 th.set_num_threads(1)
 
@@ -17,23 +18,24 @@ def neighbours(batch: int, n: int, p: float, generator: th.Generator) -> th.Tens
     return (th.rand(batch, n, n, generator=generator) < p) | th.eye(n, dtype=th.bool)
 
 
-def both_paths(module: TeamCommunication, m: th.Tensor, mask: th.Tensor, monkeypatch) -> list[tuple[th.Tensor, ...]]:
-    """(output, grad of m, grad of W_QKV) with the kernel, then with PyTorch operations."""
+def both_paths(module: th.nn.Module, inputs: list[th.Tensor], rest: list, monkeypatch) -> list[tuple[th.Tensor, ...]]:
+    """(output, grads of the inputs and of every parameter) with the kernels, then with PyTorch operations."""
     results = []
     for use_kernel in (True, False):
         with monkeypatch.context() as patch:
             if not use_kernel:
-                patch.setattr(kernels, "team_attention_ops", lambda: None)
-            x = m.detach().clone().requires_grad_()
-            out = module(x, mask)
-            grad_m, grad_w = th.autograd.grad(out, [x, module.qkv.weight], th.ones_like(out) + out.detach())
-            results.append((out.detach(), grad_m, grad_w))
+                patch.setattr(kernels, "ops", lambda: None)
+            xs = [x.detach().clone().requires_grad_() for x in inputs]
+            out = module(*xs, *rest)
+            wrt = xs + list(module.parameters())
+            grads = th.autograd.grad(out, wrt, th.ones_like(out) + out.detach(), allow_unused=True)
+            results.append((out.detach(), *(th.zeros(()) if g is None else g for g in grads)))
     return results
 
 
 def test_the_kernel_builds_on_this_machine():
     assert kernels.enabled()
-    assert kernels.team_attention_ops() is not None, "a C++ compiler is needed for the fused kernel"
+    assert kernels.ops() is not None, "a C++ compiler is needed for the fused kernels"
 
 
 @pytest.mark.parametrize("p", [1.0, 0.5, 0.0])
@@ -42,9 +44,60 @@ def test_team_communication_is_the_same_with_and_without_the_kernel(p, dtype, to
     generator = th.Generator().manual_seed(0)
     module = TeamCommunication(8, n_hops=3).to(dtype)
     m = th.randn(13, 5, 8, generator=generator, dtype=dtype)
-    fused, plain = both_paths(module, m, neighbours(13, 5, p, generator), monkeypatch)
+    fused, plain = both_paths(module, [m], [neighbours(13, 5, p, generator)], monkeypatch)
     for a, b in zip(fused, plain, strict=True):
         assert th.allclose(a, b, atol=tol, rtol=tol)
+
+
+@pytest.mark.parametrize("alive", [1.0, 0.6, 0.0])
+@pytest.mark.parametrize("dtype,tol", [(th.float64, 1e-12), (th.float32, 1e-5)])
+def test_relation_graph_is_the_same_with_and_without_the_kernel(alive, dtype, tol, monkeypatch):
+    generator = th.Generator().manual_seed(3)
+    module = OpponentGraphReasoning(4, 8).to(dtype)
+    with th.no_grad():
+        module.pair_score.weight.normal_(generator=generator)  # large enough scores for both LeakyReLU sides
+    rows, n, m = 17, 4, 3
+    agents = th.randn(rows, n, 4, generator=generator, dtype=dtype)
+    opponents = th.randn(rows, m, 4, generator=generator, dtype=dtype)
+    agents_mask = (th.rand(rows, n, generator=generator) < 0.7).to(dtype)
+    agents_mask[:, 0] = 1.0
+    opponents_mask = (th.rand(rows, m, generator=generator) < alive).to(dtype)
+    results = []
+    for use_kernel in (True, False):
+        with monkeypatch.context() as patch:
+            if not use_kernel:
+                patch.setattr(kernels, "ops", lambda: None)
+            a, o = agents.clone().requires_grad_(), opponents.clone().requires_grad_()
+            out = module(a, agents_mask, o, opponents_mask)
+            grads = th.autograd.grad(out, [a, o, *module.parameters()], th.ones_like(out) + out.detach())
+            results.append((out.detach(), *grads))
+    for x, y in zip(*results, strict=True):
+        assert th.allclose(x, y, atol=tol, rtol=tol)
+
+
+def test_pair_attention_gradients_match_finite_differences():
+    generator = th.Generator().manual_seed(4)
+    z = th.randn(5, 6, 3, generator=generator, dtype=th.float64, requires_grad=True)
+    pair = th.randn(2, 3, generator=generator, dtype=th.float64, requires_grad=True)
+    present = th.rand(5, 6, generator=generator) < 0.6
+    present[2] = False
+    for mask in (None, present):
+        assert th.autograd.gradcheck(
+            lambda z, pair, mask=mask: kernels.PairAttention.apply(z, pair, mask, 2, 0.2), (z, pair)
+        )
+
+
+def test_pair_attention_is_the_written_out_gat_attention():
+    generator = th.Generator().manual_seed(5)
+    z = th.randn(4, 5, 3, generator=generator, dtype=th.float64)
+    pair = th.randn(2, 3, generator=generator, dtype=th.float64)
+    present = th.rand(4, 5, generator=generator) < 0.6
+    present[1] = False
+    terms = z @ pair.t()
+    scores = F.leaky_relu(terms[:, -2:, :1] + terms[:, None, :, 1], 0.2)
+    expected = masked_softmax(scores, present[:, None, :]) @ z
+    got = kernels.PairAttention.apply(z, pair, present, 2, 0.2)
+    assert th.allclose(got, expected, atol=1e-12) and th.all(got[1] == 0)
 
 
 def test_kernel_gradients_match_finite_differences():
@@ -67,4 +120,4 @@ def test_a_row_that_hears_nobody_gets_zero():
 
 def test_the_environment_switch_turns_the_kernel_off(monkeypatch):
     monkeypatch.setenv("SB3_RGR_KERNELS", "0")
-    assert not kernels.enabled() and kernels.team_attention_ops() is None
+    assert not kernels.enabled() and kernels.ops() is None

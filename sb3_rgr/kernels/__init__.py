@@ -1,9 +1,11 @@
 """Fused CPU kernels, compiled on first use with PyTorch's C++ extension tool and cached.
 
-The team attention of :class:`~sb3_rgr.modules.TeamCommunication` works on teams of a few agents; PyTorch
-runs each hop as some 25 small kernels (batched 5 x 32 products, a written-out softmax, their backward),
-whose fixed costs dominate a CPU update. ``team_attention.cpp`` does one hop in one loop over the teams,
-forward and backward.
+Two attentions of the extractor work on a handful of entities per row: the team attention of
+:class:`~sb3_rgr.modules.TeamCommunication` (teams of a few agents) and the GAT attention of
+:class:`~sb3_rgr.modules.OpponentGraphReasoning` (``M`` targets over ``N + M`` sources). PyTorch runs each
+as some 20-25 small kernels (batched products of tiny matrices, a written-out softmax, their backward)
+whose fixed costs dominate a CPU update; ``team_attention.cpp`` and ``pair_attention.cpp`` do each in one
+loop over the rows, forward and backward (together about a fifth of an update on pp 5v2).
 
 The build needs a C++ compiler (the first call takes about 30 s; later processes load the cached build from
 ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``). Without one, or with
@@ -22,7 +24,8 @@ from types import ModuleType
 import torch as th
 from torch.autograd.function import once_differentiable
 
-_SOURCE = pathlib.Path(__file__).with_name("team_attention.cpp")
+_SOURCES = ("team_attention.cpp", "pair_attention.cpp")
+_FUNCTIONS = ["team_attention_forward", "team_attention_backward", "pair_attention_forward", "pair_attention_backward"]
 _NO_MASK = th.empty(0, dtype=th.bool)
 _state: dict[str, ModuleType | None] = {}
 
@@ -43,30 +46,36 @@ def enabled() -> bool:
     return os.environ.get("SB3_RGR_KERNELS", "1") != "0"
 
 
-def team_attention_ops() -> ModuleType | None:
+def ops() -> ModuleType | None:
     """The compiled extension, or ``None`` when it is disabled or cannot be built (warned once)."""
     if not enabled():
         return None
-    if "team_attention" not in _state:
+    if "ops" not in _state:
         try:
             from torch.utils.cpp_extension import load_inline
 
-            _state["team_attention"] = load_inline(
-                name=f"sb3_rgr_team_attention_{_cpu_tag()}",
-                cpp_sources=_SOURCE.read_text(),
-                functions=["team_attention_forward", "team_attention_backward"],
+            here = pathlib.Path(__file__).parent
+            _state["ops"] = load_inline(
+                name=f"sb3_rgr_kernels_{_cpu_tag()}",
+                cpp_sources=[(here / name).read_text() for name in _SOURCES],
+                functions=_FUNCTIONS,
                 extra_cflags=["-O3", "-march=native", "-fopenmp-simd"],
                 verbose=False,
             )
         except Exception as error:  # noqa: BLE001 - any build failure falls back to PyTorch operations
             warnings.warn(
-                f"sb3_rgr: the fused team-attention kernel could not be built ({type(error).__name__}: {error}); "
+                f"sb3_rgr: the fused CPU kernels could not be built ({type(error).__name__}: {error}); "
                 "using plain PyTorch operations, which are slower on CPU.",
                 RuntimeWarning,
                 stacklevel=2,
             )
-            _state["team_attention"] = None
-    return _state["team_attention"]
+            _state["ops"] = None
+    return _state["ops"]
+
+
+def usable(x: th.Tensor) -> bool:
+    """Whether the fused kernels can take ``x``: a CPU float32 / float64 tensor, and a built extension."""
+    return x.device.type == "cpu" and x.dtype in (th.float32, th.float64) and ops() is not None
 
 
 class TeamAttentionHop(th.autograd.Function):
@@ -80,10 +89,8 @@ class TeamAttentionHop(th.autograd.Function):
 
     @staticmethod
     def forward(ctx, qkv: th.Tensor, mask: th.Tensor | None, scale: float) -> th.Tensor:
-        ops = team_attention_ops()
-        assert ops is not None, "TeamAttentionHop needs the compiled kernel"
         qkv = qkv.contiguous()
-        out, weights = ops.team_attention_forward(qkv, _NO_MASK if mask is None else mask, scale)
+        out, weights = ops().team_attention_forward(qkv, _NO_MASK if mask is None else mask, scale)
         ctx.save_for_backward(qkv, weights, out)
         ctx.scale = scale
         return out
@@ -92,5 +99,35 @@ class TeamAttentionHop(th.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_out: th.Tensor):
         qkv, weights, out = ctx.saved_tensors
-        grad_qkv = team_attention_ops().team_attention_backward(grad_out, qkv, weights, out, ctx.scale)
+        grad_qkv = ops().team_attention_backward(grad_out, qkv, weights, out, ctx.scale)
         return grad_qkv, None, None
+
+
+class PairAttention(th.autograd.Function):
+    """GAT attention of the last ``T`` sources (targets) over all ``S`` sources, fused (first derivatives only):
+    ``out_j = sum_k softmax_k(LeakyReLU(a_t . z_j + a_s . z_k)) z_k`` over the present sources.
+
+    :param z: ``(R, S, d)`` sources
+    :param pair: ``(2, d)``, rows ``a_t`` and ``a_s``
+    :param mask: ``(R, S)`` bool of present sources, or ``None`` when all are
+    :param n_targets: ``T``
+    :param negative_slope: of the LeakyReLU
+    :return: ``(R, T, d)``
+    """
+
+    @staticmethod
+    def forward(ctx, z, pair, mask, n_targets, negative_slope):
+        z, pair = z.contiguous(), pair.contiguous()
+        out, weights, scores = ops().pair_attention_forward(
+            z, pair, _NO_MASK if mask is None else mask, n_targets, negative_slope
+        )
+        ctx.save_for_backward(z, pair, weights, scores)
+        ctx.negative_slope = negative_slope
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        z, pair, weights, scores = ctx.saved_tensors
+        grad_z, grad_pair = ops().pair_attention_backward(grad_out, z, pair, weights, scores, ctx.negative_slope)
+        return grad_z, grad_pair, None, None, None
