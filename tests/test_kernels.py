@@ -18,18 +18,18 @@ def neighbours(batch: int, n: int, p: float, generator: th.Generator) -> th.Tens
     return (th.rand(batch, n, n, generator=generator) < p) | th.eye(n, dtype=th.bool)
 
 
-def both_paths(module: th.nn.Module, inputs: list[th.Tensor], rest: list, monkeypatch) -> list[tuple[th.Tensor, ...]]:
-    """(output, grads of the inputs and of every parameter) with the kernels, then with PyTorch operations."""
+def both_paths(module: th.nn.Module, call, inputs: list[th.Tensor], monkeypatch) -> list[tuple[th.Tensor, ...]]:
+    """(output, grads of the inputs and of every parameter of ``module``) of ``call(*inputs)`` with the kernels,
+    then with PyTorch operations."""
     results = []
     for use_kernel in (True, False):
         with monkeypatch.context() as patch:
             if not use_kernel:
                 patch.setattr(kernels, "ops", lambda: None)
             xs = [x.detach().clone().requires_grad_() for x in inputs]
-            out = module(*xs, *rest)
-            wrt = xs + list(module.parameters())
-            grads = th.autograd.grad(out, wrt, th.ones_like(out) + out.detach(), allow_unused=True)
-            results.append((out.detach(), *(th.zeros(()) if g is None else g for g in grads)))
+            out = call(*xs)
+            grads = th.autograd.grad(out, xs + list(module.parameters()), th.ones_like(out) + out.detach())
+            results.append((out.detach(), *grads))
     return results
 
 
@@ -44,7 +44,8 @@ def test_team_communication_is_the_same_with_and_without_the_kernel(p, dtype, to
     generator = th.Generator().manual_seed(0)
     module = TeamCommunication(8, n_hops=3).to(dtype)
     m = th.randn(13, 5, 8, generator=generator, dtype=dtype)
-    fused, plain = both_paths(module, [m], [neighbours(13, 5, p, generator)], monkeypatch)
+    mask = neighbours(13, 5, p, generator)
+    fused, plain = both_paths(module, lambda x: module(x, mask), [m], monkeypatch)
     for a, b in zip(fused, plain, strict=True):
         assert th.allclose(a, b, atol=tol, rtol=tol)
 
@@ -62,16 +63,10 @@ def test_relation_graph_is_the_same_with_and_without_the_kernel(alive, dtype, to
     agents_mask = (th.rand(rows, n, generator=generator) < 0.7).to(dtype)
     agents_mask[:, 0] = 1.0
     opponents_mask = (th.rand(rows, m, generator=generator) < alive).to(dtype)
-    results = []
-    for use_kernel in (True, False):
-        with monkeypatch.context() as patch:
-            if not use_kernel:
-                patch.setattr(kernels, "ops", lambda: None)
-            a, o = agents.clone().requires_grad_(), opponents.clone().requires_grad_()
-            out = module(a, agents_mask, o, opponents_mask)
-            grads = th.autograd.grad(out, [a, o, *module.parameters()], th.ones_like(out) + out.detach())
-            results.append((out.detach(), *grads))
-    for x, y in zip(*results, strict=True):
+    fused, plain = both_paths(
+        module, lambda a, o: module(a, agents_mask, o, opponents_mask), [agents, opponents], monkeypatch
+    )
+    for x, y in zip(fused, plain, strict=True):
         assert th.allclose(x, y, atol=tol, rtol=tol)
 
 

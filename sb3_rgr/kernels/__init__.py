@@ -60,6 +60,7 @@ def ops() -> ModuleType | None:
                 cpp_sources=[(here / name).read_text() for name in _SOURCES],
                 functions=_FUNCTIONS,
                 extra_cflags=["-O3", "-march=native", "-fopenmp-simd"],
+                extra_include_paths=[str(here)],
                 verbose=False,
             )
         except Exception as error:  # noqa: BLE001 - any build failure falls back to PyTorch operations

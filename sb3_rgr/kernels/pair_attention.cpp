@@ -1,5 +1,7 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+
+#include "softmax_rows.h"
 #include <cmath>
 #include <mutex>
 #include <vector>
@@ -17,7 +19,7 @@ void pair_forward_kernel(const T* z, const T* pair, const bool* mask, T* out, T*
   const T* a_t = pair;
   const T* a_s = pair + D;
   at::parallel_for(0, R, 1, [&](int64_t r0, int64_t r1) {
-    std::vector<T> src(S);
+    std::vector<T> src(S), lrelu(S);
     for (int64_t r = r0; r < r1; ++r) {
       const T* zr = z + r * S * D;
       const bool* present = mask ? mask + r * S : nullptr;
@@ -34,34 +36,11 @@ void pair_forward_kernel(const T* z, const T* pair, const bool* mask, T* out, T*
 #pragma omp simd reduction(+ : target)
         for (int64_t c = 0; c < D; ++c) target += a_t[c] * zj[c];
         T* e = scores + (r * NT + j) * S;
-        T* w = weights + (r * NT + j) * S;
-        bool any = false;
-        T best = 0;
         for (int64_t k = 0; k < S; ++k) {
-          const T x = target + src[k];
-          e[k] = x;
-          if (present && !present[k]) continue;
-          const T y = x > 0 ? x : slope * x;
-          if (!any || y > best) best = y;
-          any = true;
+          e[k] = target + src[k];
+          lrelu[k] = e[k] > 0 ? e[k] : slope * e[k];
         }
-        T total = 0;
-        for (int64_t k = 0; k < S; ++k) {
-          const T y = e[k] > 0 ? e[k] : slope * e[k];
-          w[k] = (present && !present[k]) ? T(0) : std::exp(y - best);
-          total += w[k];
-        }
-        const T inv = total > 0 ? T(1) / total : T(0);
-        T* __restrict__ o = out + (r * NT + j) * D;
-        for (int64_t c = 0; c < D; ++c) o[c] = 0;
-        for (int64_t k = 0; k < S; ++k) {
-          w[k] *= inv;
-          const T wk = w[k];
-          if (wk == 0) continue;
-          const T* __restrict__ zk = zr + k * D;
-#pragma omp simd
-          for (int64_t c = 0; c < D; ++c) o[c] += wk * zk[c];
-        }
+        softmax_aggregate(lrelu.data(), present, S, zr, D, D, weights + (r * NT + j) * S, out + (r * NT + j) * D);
       }
     }
   });

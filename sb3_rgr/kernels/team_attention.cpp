@@ -1,5 +1,7 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+
+#include "softmax_rows.h"
 #include <cmath>
 #include <vector>
 
@@ -20,8 +22,6 @@ void forward_kernel(const T* qkv, const bool* mask, T* out, T* attn, int64_t B, 
       for (int64_t i = 0; i < N; ++i) {
         const T* q = base + i * row;
         const bool* valid = mask ? mask + (b * N + i) * N : nullptr;
-        bool any = false;
-        T best = 0;
         for (int64_t j = 0; j < N; ++j) {
           if (valid && !valid[j]) continue;
           const T* k = base + j * row + D;
@@ -29,26 +29,9 @@ void forward_kernel(const T* qkv, const bool* mask, T* out, T* attn, int64_t B, 
 #pragma omp simd reduction(+ : acc)
           for (int64_t c = 0; c < D; ++c) acc += q[c] * k[c];
           s[j] = acc * scale;
-          if (!any || s[j] > best) best = s[j];
-          any = true;
         }
-        T total = 0;
-        T* a = attn + (b * N + i) * N;
-        for (int64_t j = 0; j < N; ++j) {
-          a[j] = (valid && !valid[j]) ? T(0) : std::exp(s[j] - best);
-          total += a[j];
-        }
-        const T inv = total > 0 ? T(1) / total : T(0);
         T* __restrict__ o = out + (b * N + i) * D;
-        for (int64_t c = 0; c < D; ++c) o[c] = 0;
-        for (int64_t j = 0; j < N; ++j) {
-          a[j] *= inv;
-          const T w = a[j];
-          if (w == 0) continue;
-          const T* __restrict__ v = base + j * row + 2 * D;
-#pragma omp simd
-          for (int64_t c = 0; c < D; ++c) o[c] += w * v[c];
-        }
+        softmax_aggregate(s.data(), valid, N, base + 2 * D, row, D, attn + (b * N + i) * N, o);
         for (int64_t c = 0; c < D; ++c) o[c] = o[c] > 0 ? o[c] : T(0);
       }
     }
