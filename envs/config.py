@@ -9,6 +9,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+REWARD_MODES = ("team", "individual")
+
 
 @dataclass(frozen=True)
 class TaskConfig:
@@ -42,12 +44,27 @@ class TaskConfig:
     """Team reward when every opponent has been removed."""
     capture_reward: float = 1.0
     """Team reward per opponent removed in a step."""
+    reward: str = "team"
+    """``"team"``: every agent gets the team reward (captures, success, failure, minus ``distance_coef`` times the
+    mean over alive opponents of the distance to the nearest agent). ``"individual"``: per-agent credit, each
+    agent's own potential-based shaping ``gamma * phi(s') - phi(s)`` with ``phi = -potential_coef`` times its
+    distance to its nearest alive opponent (0 once none is alive or the episode terminated), ``capture_reward`` to
+    the agent that removed an opponent (split between several touching it in the same step), and the team's
+    ``success_reward`` / ``-failure_penalty`` to every agent."""
     distance_coef: float = 0.1
-    """Shaping: minus this times the mean, over alive opponents, of the distance to the nearest agent."""
+    """Team shaping: minus this times the mean, over alive opponents, of the distance to the nearest agent."""
+    potential_coef: float = 10.0
+    """Individual shaping: scale of the potential ``phi`` (per unit of distance)."""
+    shaping_gamma: float = 0.99
+    """Individual shaping: the discount in ``gamma * phi(s') - phi(s)``; set it to the learner's gamma."""
 
     def __post_init__(self) -> None:
+        if self.reward not in REWARD_MODES:
+            raise ValueError(f"reward must be one of {REWARD_MODES}, got {self.reward!r}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if f.type == "str":
+                continue
             if f.type == "int":
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise ValueError(f"{f.name} must be an integer, got {value!r}")
@@ -64,6 +81,8 @@ class TaskConfig:
         for name in self._non_negative():
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.shaping_gamma <= 1:
+            raise ValueError(f"shaping_gamma must be in [0, 1], got {self.shaping_gamma!r}")
         if not 0 <= self.damping < 1:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
         if max(self.agent_size, self.opponent_size) >= self.arena_half_size:
@@ -76,7 +95,7 @@ class TaskConfig:
         )
 
     def _non_negative(self) -> tuple[str, ...]:
-        return ("success_reward", "capture_reward", "distance_coef")
+        return ("success_reward", "capture_reward", "distance_coef", "potential_coef")
 
     @classmethod
     def from_options(cls, **options) -> TaskConfig:

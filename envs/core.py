@@ -25,6 +25,9 @@ class BatchedTask:
     :param n_envs: number of environments stepped together
     """
 
+    entity_extras = 0
+    """Task columns after the layout's entity columns (see :meth:`_entity_extras`)."""
+
     def __init__(self, config: TaskConfig, n_envs: int = 1) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
@@ -69,10 +72,14 @@ class BatchedTask:
         """Advance every environment by one step.
 
         :param actions: discrete moves, shape ``(E, N)``, already validated
-        :return: per-environment arrays ``reward``, ``terminated``, ``truncated``, ``success``, ``failure``,
-            ``captures`` (opponents removed this step) and ``alive`` (opponents left)
+        :return: ``reward`` per agent ``(E, N)`` (see :attr:`TaskConfig.reward`) and per-environment arrays
+            ``terminated``, ``truncated``, ``success``, ``failure``, ``captures`` (opponents removed this step)
+            and ``alive`` (opponents left)
         """
         cfg = self.config
+        individual = cfg.reward == "individual"
+        if individual:
+            phi_before = self._potential(pairwise_offsets(self.agent_pos, self.opp_pos)[2], self.alive)
         # Removed opponents keep their last position but never move again.
         opp_accel = self._opponent_accel() * self.alive[..., None]
         integrate(
@@ -85,7 +92,8 @@ class BatchedTask:
         )
 
         _, _, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # (E, N, M)
-        caught = (dist < self._catch_dist).any(axis=1) & self.alive
+        touching = (dist < self._catch_dist) & self.alive[:, None, :]
+        caught = touching.any(axis=1)
         self.alive &= ~caught
         self.opp_vel[caught] = 0.0
         captures = caught.sum(axis=1)
@@ -97,14 +105,19 @@ class BatchedTask:
         terminated = success | failure
         truncated = (self.t >= cfg.max_cycles) & ~terminated
 
-        nearest = np.where(self.alive[:, None, :], dist, np.inf).min(axis=1)  # (E, M)
-        shaping = np.where(self.alive, nearest, 0.0).sum(axis=1) / np.maximum(n_alive, 1)
-        reward = (
-            cfg.capture_reward * captures
-            + cfg.success_reward * success
-            - self._failure_penalty() * failure
-            - cfg.distance_coef * shaping
-        )
+        outcome = cfg.success_reward * success - self._failure_penalty() * failure  # (E,)
+        if individual:
+            phi_after = np.where(terminated[:, None], 0.0, self._potential(dist, self.alive))
+            # Each removed opponent's credit goes to the agents touching it, split evenly.
+            credit = (touching / np.maximum(touching.sum(axis=1, keepdims=True), 1)).sum(axis=2)  # (E, N)
+            reward = (
+                cfg.shaping_gamma * phi_after - phi_before + cfg.capture_reward * credit + outcome[:, None]
+            )
+        else:
+            nearest = np.where(self.alive[:, None, :], dist, np.inf).min(axis=1)  # (E, M)
+            shaping = np.where(self.alive, nearest, 0.0).sum(axis=1) / np.maximum(n_alive, 1)
+            team = cfg.capture_reward * captures + outcome - cfg.distance_coef * shaping
+            reward = np.repeat(team[:, None], self.n_agents, axis=1)
         return {
             "reward": reward.astype(np.float32),
             "terminated": terminated,
@@ -115,10 +128,17 @@ class BatchedTask:
             "alive": n_alive,
         }
 
+    def _potential(self, dist: np.ndarray, alive: np.ndarray) -> np.ndarray:
+        """``phi`` of every agent ``(E, N)``: minus ``potential_coef`` times its distance to the nearest alive
+        opponent, 0 where none is alive; ``dist`` is ``(E, N, M)``."""
+        nearest = np.where(alive[:, None, :], dist, np.inf).min(axis=2)
+        return np.where(np.isfinite(nearest), -self.config.potential_coef * nearest, 0.0)
+
     def observe(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         """Entity observations of every agent of the given environments, rows team-contiguous.
 
-        :return: the layout's keys, each ``(len(envs) * N, ...)`` float32
+        :return: the layout's keys, each ``(len(envs) * N, ...)`` float32; entity rows carry the columns of
+            :mod:`sb3_rgr.layout` (``entity_dim`` of them)
         """
         f32 = np.float32
         E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
@@ -133,16 +153,32 @@ class BatchedTask:
         opponents = opp.take(self._opp_rows[: E * N * M], axis=0)
         opponents -= np.repeat(origin, M, axis=0)
         mask = np.repeat(self.alive[envs].astype(f32), N, axis=0)  # (E * N, M)
-        opponents *= mask.reshape(-1, 1)
+        ally_extras = opp_extras = None
+        if self.entity_extras:
+            ally_extras = self._entity_extras(self.agent_pos[envs]).reshape(E * N, -1).take(
+                self._ally_rows[: E * N * (N - 1)], axis=0)
+            opp_extras = self._entity_extras(self.opp_pos[envs]).reshape(E * M, -1).take(
+                self._opp_rows[: E * N * M], axis=0)
+        allies = layout.entity_rows(allies[:, :2], allies[:, 2:], extras=ally_extras)
+        opponents = layout.entity_rows(opponents[:, :2], opponents[:, 2:], mask.reshape(-1), opp_extras)
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
             layout.SELF: own,
-            layout.ALLIES: allies.reshape(E * N, N - 1, 4),
+            layout.ALLIES: allies.reshape(E * N, N - 1, self.entity_dim),
             layout.ALLIES_MASK: np.ones((E * N, N - 1), dtype=f32),
-            layout.OPPONENTS: opponents.reshape(E * N, M, 4),
+            layout.OPPONENTS: opponents.reshape(E * N, M, self.entity_dim),
             layout.OPPONENTS_MASK: mask,
             layout.TEAM: np.repeat(team, N, axis=0),
         }
+
+    @property
+    def entity_dim(self) -> int:
+        """Columns of an entity row: the layout's :data:`~sb3_rgr.layout.ENTITY_DIM` plus the task's extras."""
+        return layout.ENTITY_DIM + self.entity_extras
+
+    def _entity_extras(self, world_pos: np.ndarray) -> np.ndarray:
+        """Task columns of entities at world positions ``(E, K, 2)``: ``(E, K, entity_extras)``."""
+        raise NotImplementedError
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError

@@ -22,6 +22,7 @@ class DefenderAttackerTask(BatchedTask):
     """
 
     config: DefenderAttackerConfig
+    entity_extras = 1  # layout.BASE_DIST: every teammate's and attacker's distance to the base
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
@@ -46,6 +47,9 @@ class DefenderAttackerTask(BatchedTask):
         # The acceleration that would reach the desired velocity in one step, within the attacker's limit.
         needed = (desired - self.opp_vel * (1.0 - cfg.damping)) / cfg.dt
         return clip_norm(needed, cfg.opponent_accel)
+
+    def _entity_extras(self, world_pos: np.ndarray) -> np.ndarray:
+        return norm2(world_pos)[..., None]
 
     def _failure(self) -> np.ndarray:
         reach = self.config.base_radius + self.config.opponent_size

@@ -36,7 +36,7 @@ class AdversarialParallelEnv(ParallelEnv):
         n = self.config.n_agents
         self.possible_agents = [f"{spec.agent_prefix}_{i}" for i in range(n)]
         self.agents: list[str] = []
-        self._observation_space = layout.make_space(n, self.config.n_opponents)
+        self._observation_space = layout.make_space(n, self.config.n_opponents, entity_dim=self._task.entity_dim)
         self._action_space = spaces.Discrete(N_ACTIONS)
 
     @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo expects
@@ -65,14 +65,14 @@ class AdversarialParallelEnv(ParallelEnv):
         moves = validate_actions([actions[a] for a in self.agents], len(self.agents))
         out = self._task.step(moves[None])
         obs = self._split(self._task.observe())
-        reward = float(out["reward"][0])
+        rewards = out["reward"][0].tolist()
         term, trunc = bool(out["terminated"][0]), bool(out["truncated"][0])
         agents = self.agents
         if term or trunc:
             self.agents = []
         return (
             obs,
-            {a: reward for a in agents},
+            dict(zip(agents, rewards)),
             {a: term for a in agents},
             {a: trunc for a in agents},
             {a: self._info(out) for a in agents},

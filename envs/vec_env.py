@@ -40,7 +40,7 @@ class NativeVecEnv(VecEnv):
         self.config = make_config(task, **options)
         self.task = spec.task_cls(self.config, n_envs)
         self.n_envs, self.n_agents = self.task.n_envs, self.config.n_agents
-        obs_space = layout.make_space(self.n_agents, self.config.n_opponents)
+        obs_space = layout.make_space(self.n_agents, self.config.n_opponents, entity_dim=self.task.entity_dim)
         self.render_mode = render_mode
         super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))
         self._actions: np.ndarray | None = None
@@ -89,7 +89,7 @@ class NativeVecEnv(VecEnv):
             fresh = self.task.observe(ended)
             for k, v in fresh.items():
                 obs[k][rows_idx] = v
-        return obs, np.repeat(out["reward"], N), np.repeat(done, N), infos
+        return obs, out["reward"].reshape(-1), np.repeat(done, N), infos
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

@@ -17,12 +17,16 @@ import tyro
 from .errors import CLIError
 
 Task = Literal["predator-prey", "defender-attacker"]
-Method = Literal["cpf-rgr", "transfer"]
+Method = Literal["cpf-rgr", "transfer", "mlp"]
+Reward = Literal["team", "individual"]
 PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker"]
 
 TASK_NAMES: tuple[str, ...] = ("predator-prey", "defender-attacker")
-METHOD_NAMES: tuple[str, ...] = ("cpf-rgr", "transfer")
-METHOD_LABELS = {"cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "greedy": "Greedy (scripted)", "random": "Random"}
+REWARD_NAMES: tuple[str, ...] = ("team", "individual")
+METHOD_NAMES: tuple[str, ...] = ("cpf-rgr", "transfer", "mlp")
+METHOD_LABELS = {
+    "cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "mlp": "MLP", "greedy": "Greedy (scripted)", "random": "Random",
+}
 DEFAULT_SIZES = {"predator-prey": (5, 2), "defender-attacker": (2, 3)}
 PAPER_CURRICULA = {
     "predator-prey": "5v2,7v3,10v4,15v5,20v6",
@@ -72,7 +76,9 @@ class TrainArgs:
     opponents: int | None = None
     """Number of opponents of a single-stage run (task default: 2 prey / 3 attackers); ignored with --curriculum."""
     method: Method = "cpf-rgr"
-    """cpf-rgr: the full relational graph reasoning model; transfer: the TRANSFER baseline (no opponent graph)."""
+    """cpf-rgr: the full relational graph reasoning model; transfer: the TRANSFER baseline (no opponent graph); mlp:
+    plain shared-parameter PPO over the flattened entity rows, nearest first (no graph, no communication; its input
+    width is fixed by the first stage, so a curriculum keeps the first stage's slot counts)."""
     preset: PresetName = "none"
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
@@ -130,7 +136,7 @@ class TrainArgs:
     intrinsic_sign: float = -1.0
     """Sign of the intrinsic reward: -1 rewards accurate prediction, +1 rewards surprise (cpf-rgr only)."""
     hidden_dim: int = 64
-    """Width of the entity encoders, attention and heads."""
+    """Width of the entity encoders, attention and heads (mlp: width of its two hidden layers)."""
     lstm_dim: int | None = None
     """State size of the opponent LSTM (cpf-rgr only; None: hidden-dim // 2)."""
     n_heads: int = 1
@@ -141,6 +147,10 @@ class TrainArgs:
     """Agents farther apart than this do not communicate (None: everyone talks to everyone)."""
     max_cycles: int = 50
     """Episode limit in steps."""
+    reward: Reward = "individual"
+    """Training reward: individual (per-agent credit: own potential-based distance shaping, capture credit to the
+    catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). SR and EL do
+    not depend on it; evaluation tables report MR under --reward of evaluate.py."""
 
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always at the end of a stage)."""
@@ -190,6 +200,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
+    "reward",
 )
 
 
@@ -225,6 +236,7 @@ def validate_train(args: TrainArgs) -> None:
     """Raise :class:`CLIError` naming the first bad option."""
     _require(args.task in TASK_NAMES, f"unknown task {args.task!r}; choose one of {TASK_NAMES}")
     _require(args.method in METHOD_NAMES, f"unknown method {args.method!r}; choose one of {METHOD_NAMES}")
+    _require(args.reward in REWARD_NAMES, f"unknown reward {args.reward!r}; choose one of {REWARD_NAMES}")
     for name in ("agents", "opponents"):
         value = getattr(args, name)
         _require(value is None or value >= 1, f"--{name} must be >= 1, got {value}")
@@ -285,7 +297,7 @@ class EvalArgs:
     """Number of opponents to test (default: the size the run finished with)."""
     scenarios: str = ""
     """Comma-separated scenarios to test, e.g. 5v1,5v3,7v3 (overrides --agents/--opponents)."""
-    method: Literal["auto", "cpf-rgr", "transfer"] = "auto"
+    method: Literal["auto", "cpf-rgr", "transfer", "mlp"] = "auto"
     """Architecture of a bare model file without a run config (auto: read it from the file)."""
     task: Literal["auto", "predator-prey", "defender-attacker"] = "auto"
     """Task to test on (auto: the run's task; required for reference rows without a run)."""

@@ -13,21 +13,32 @@ EPISODE_WINDOW = 100
 
 
 def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: int, backend: str = "native",
-             render_mode: str | None = None):
-    """The team VecEnv of ``n_envs`` games (``n_envs * N`` rows), wrapped in VecMonitor."""
+             render_mode: str | None = None, reward: str = "team", gamma: float = 0.99):
+    """The team VecEnv of ``n_envs`` games (``n_envs * N`` rows), wrapped in VecMonitor.
+
+    :param reward: the task's reward mode (``team`` / ``individual``)
+    :param gamma: the discount of the individual mode's potential-based shaping (the learner's)
+    """
     import envs
 
     try:
         return envs.make_vec_env(
             task, n_envs, n_agents=scenario.n_agents, n_opponents=scenario.n_opponents, seed=seed,
-            backend=backend, render_mode=render_mode, max_cycles=max_cycles,
+            backend=backend, render_mode=render_mode, max_cycles=max_cycles, reward=reward, shaping_gamma=gamma,
         )
     except ValueError as exc:
         raise CLIError(f"cannot build {task} {scenario}: {exc}") from None
 
 
-def policy_kwargs(args: TrainArgs) -> dict:
-    """The size-independent architecture of the method (what ``load_into`` needs to match)."""
+POLICIES = {"cpf-rgr": "RGRPolicy", "transfer": "RGRPolicy", "mlp": "EntityMLPPolicy"}
+
+
+def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
+    """The size-independent architecture of the method (what ``load_into`` needs to match); the MLP's slot
+    counts come from the first stage."""
+    if args.method == "mlp":
+        return dict(net_arch=[args.hidden_dim, args.hidden_dim], ally_slots=first_stage.n_agents - 1,
+                    opponent_slots=first_stage.n_opponents)
     return dict(
         hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr",
@@ -54,12 +65,15 @@ def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str
     """A fresh RGRPPO for ``env`` with the run's PPO and architecture options."""
     from sb3_rgr import RGRPPO
 
+    from .config import stages_of
+
     return RGRPPO(
-        "RGRPolicy", env, learning_rate=args.learning_rate, n_steps=args.n_steps,
+        POLICIES[args.method], env, learning_rate=args.learning_rate, n_steps=args.n_steps,
         batch_size=batch_size(args, scenario.n_agents), n_epochs=args.n_epochs, gamma=args.gamma,
         gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
         max_grad_norm=args.max_grad_norm, pred_coef=args.pred_coef, beta=args.beta,
-        intrinsic_sign=args.intrinsic_sign, policy_kwargs=policy_kwargs(args), seed=seed, device=device, verbose=0,
+        intrinsic_sign=args.intrinsic_sign, policy_kwargs=policy_kwargs(args, stages_of(args)[0]), seed=seed,
+        device=device, verbose=0,
         # SB3 fills its episode windows per VecEnv row; N rows per episode make this a 100-episode window.
         stats_window_size=EPISODE_WINDOW * scenario.n_agents,
     )

@@ -81,8 +81,12 @@ def _method_of(path: Path, override: str) -> str:
     from .checkpoints import read_model_info
 
     kwargs = read_model_info(path).get("policy_kwargs", {})
-    if "opponent_graph" in kwargs:
+    found = None
+    if "opponent_slots" in kwargs:
+        found = "mlp"
+    elif "opponent_graph" in kwargs:
         found = "cpf-rgr" if kwargs["opponent_graph"] else "transfer"
+    if found is not None:
         if override != "auto" and override != found:
             raise CLIError(f"{path} holds a {found} policy, not {override}")
         return found

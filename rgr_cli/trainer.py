@@ -156,7 +156,8 @@ class Trainer:
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
-        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend)
+        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=args.reward,
+                       gamma=args.gamma)
         if resuming:
             from sb3_rgr import RGRPPO
 

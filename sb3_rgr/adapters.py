@@ -153,11 +153,13 @@ class FlatLayoutAdapter(ParallelEnv):
             if agent not in flat:
                 continue
             x = np.append(np.asarray(flat[agent], dtype=np.float32).ravel(), np.float32(0.0))
+            allies = x[ally_idx].reshape(n_allies, 4)
+            opponents = x[opp_idx]
             out[agent] = {
                 layout.SELF: x[own_idx],
-                layout.ALLIES: x[ally_idx].reshape(n_allies, 4),
+                layout.ALLIES: layout.entity_rows(allies[:, :2], allies[:, 2:]),
                 layout.ALLIES_MASK: np.ones(n_allies, dtype=np.float32),
-                layout.OPPONENTS: x[opp_idx] * alive[:, None],
+                layout.OPPONENTS: layout.entity_rows(opponents[:, :2], opponents[:, 2:], alive),
                 layout.OPPONENTS_MASK: alive.copy(),
                 layout.TEAM: self._team.copy(),
             }

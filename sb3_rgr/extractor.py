@@ -19,6 +19,8 @@ from sb3_rgr.modules import (
     self_as_entity,
 )
 
+LSTM_ORDERS = ("nearest", "index")
+
 
 def check_team_rows(team: th.Tensor, n_agents: int) -> None:
     """Raise unless the rows are whole teams: ``R`` a multiple of ``N`` and every group of ``N``
@@ -72,6 +74,8 @@ class RGRExtractor(BaseFeaturesExtractor):
     :param n_hops: ``K``, communication hops
     :param comm_range: communication radius in world units (``None``: every teammate is heard)
     :param opponent_graph: ``True`` for CPF-RGR, ``False`` for TRANSFER
+    :param lstm_order: order of the alive opponents in the LSTM's input: ``"nearest"`` first (the
+        default; the model is then invariant to the slot order of the opponents) or slot ``"index"``
     """
 
     def __init__(
@@ -83,8 +87,12 @@ class RGRExtractor(BaseFeaturesExtractor):
         n_hops: int = 3,
         comm_range: float | None = None,
         opponent_graph: bool = True,
+        lstm_order: str = "nearest",
     ):
         layout.check_space(observation_space)
+        if lstm_order not in LSTM_ORDERS:
+            raise ValueError(f"unknown lstm_order {lstm_order!r}; choose one of {LSTM_ORDERS}")
+        self.lstm_order = lstm_order
         super().__init__(observation_space, features_dim=2 * hidden_dim)
         self_dim = observation_space[layout.SELF].shape[0]
         entity_dim = observation_space[layout.OPPONENTS].shape[1]
@@ -144,7 +152,12 @@ class RGRExtractor(BaseFeaturesExtractor):
             agents_mask = th.cat([allies_mask.new_ones(rows, 1), allies_mask], dim=1)  # (R, N), also for N = 1
             h_opp = self.relation_graph(agents, agents_mask, opponents, opponents_mask)
             predictions = self.predictor(h_opp, opponents)
-            h_r = self.opponent_lstm(h_opp, opponents_mask)
+            # The LSTM reads the opponents nearest-first; the predictions above stay in slot order, so the
+            # target of slot j at t (its position at t + 1) is still opponent j's.
+            order_key = None
+            if self.lstm_order == "nearest":
+                order_key = opponents[..., 0].square() + opponents[..., 1].square()
+            h_r = self.opponent_lstm(h_opp, opponents_mask, order_key)
             m = self.fusion(th.cat([h_a, h_r], dim=-1))
         else:
             m = self.fusion(h_a)

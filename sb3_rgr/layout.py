@@ -5,14 +5,28 @@ Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
 ``self``            ``(F_s,)``       the agent's own state; ``self[:2]`` is its position in the world
                                      frame (any fixed origin), ``self[2:4]`` its velocity.
 ``allies``          ``(N - 1, F_e)`` the teammates in agent-index order with the agent itself left out
-                                     (agent ``i``'s row ``c`` is agent ``c + (c >= i)``), ``[:, :2]``
-                                     positions relative to the agent.
+                                     (agent ``i``'s row ``c`` is agent ``c + (c >= i)``), entity rows.
 ``allies_mask``     ``(N - 1,)``     1.0 for a present teammate, 0.0 for an absent (padded) one.
-``opponents``       ``(M, F_e)``     the opponents, ``[:, :2]`` positions relative to the agent.
+``opponents``       ``(M, F_e)``     the opponents in a fixed slot order (slot ``j`` is always opponent
+                                     ``j``, so ``t`` and ``t + 1`` pair up), entity rows.
 ``opponents_mask``  ``(M,)``         1.0 for an alive opponent; dead ones are masked, their rows zero.
 ``team``            ``(2,)``         ``(episode key, step)``: identical for every member of one team at
                                      one step and (with overwhelming probability) different otherwise,
                                      so a policy can prove that a minibatch row group is one team.
+
+An entity row (teammate or opponent) has these columns, all in the agent's frame:
+
+``[0:2]`` ``POS``        position relative to the agent (entity minus agent)
+``[2:4]`` ``VEL``        velocity (world frame, not relative)
+``[4]``   ``DIST``       distance to the agent, ``|POS|``
+``[5:7]`` ``DIR``        unit direction from the agent, ``POS / DIST`` (zero at distance zero)
+``[7:]``                 task extras, after :data:`ENTITY_DIM` columns; defender-attacker has one,
+                         ``BASE_DIST``: the entity's distance to the base (the origin)
+
+Rows of absent teammates and dead opponents are zero in every column. Distances and directions are
+what a policy needs to find "the nearest one" without learning a square root; :func:`entity_rows` builds
+them from the position and velocity columns, for the tasks of this project and for adapters alike.
+Only the first four columns are required by the policies (``F_e >= 4``; any extra column is a feature).
 
 The team size ``N`` is ``allies.shape[0] + 1`` and the number of opponents ``M`` is
 ``opponents.shape[0]``; the weights of a policy never depend on either.
@@ -31,17 +45,26 @@ OPPONENTS_MASK = "opponents_mask"
 TEAM = "team"
 KEYS = (SELF, ALLIES, ALLIES_MASK, OPPONENTS, OPPONENTS_MASK, TEAM)
 
+POS = slice(0, 2)
+VEL = slice(2, 4)
+DIST = 4
+DIR = slice(5, 7)
+BASE_DIST = 7
+ENTITY_DIM = 7
+"""Columns of an entity row without task extras: position, velocity, distance, direction."""
+
 # Episode keys are integers below 2**24 so that float32 stores them exactly.
 TEAM_KEY_RANGE = 2**24
 
 
-def make_space(n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = 4) -> spaces.Dict:
+def make_space(n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = ENTITY_DIM) -> spaces.Dict:
     """Build the observation space of one agent.
 
     :param n_agents: team size ``N`` (>= 1)
     :param n_opponents: number of opponent slots ``M`` (>= 1)
     :param self_dim: features of the agent's own state (>= 2, position first)
-    :param entity_dim: features of a teammate or opponent row (>= 2, relative position first)
+    :param entity_dim: features of a teammate or opponent row (>= 2, relative position first; the tasks
+        of this project use :data:`ENTITY_DIM` plus their extras)
     """
     inf = np.float32(np.inf)
     return spaces.Dict(
@@ -66,9 +89,33 @@ def check_space(space: spaces.Space) -> tuple[int, int]:
     allies, opponents = space[ALLIES].shape, space[OPPONENTS].shape
     if len(allies) != 2 or len(opponents) != 2 or allies[1] != opponents[1]:
         raise ValueError(f"allies {allies} and opponents {opponents} must be (rows, F_e) tables with equal F_e")
-    if space[SELF].shape[0] < 2 or opponents[1] < 2:
-        raise ValueError("self and entity rows need at least a 2-D position")
+    if space[SELF].shape[0] < 2 or opponents[1] < 4:
+        raise ValueError("self rows need at least a 2-D position and entity rows a position and a velocity")
     return allies[0] + 1, opponents[0]
+
+
+def entity_rows(
+    rel_pos: np.ndarray, vel: np.ndarray, mask: np.ndarray | None = None, extras: np.ndarray | None = None
+) -> np.ndarray:
+    """Entity rows with the layout's columns from relative positions and velocities.
+
+    :param rel_pos: ``(..., K, 2)`` positions relative to the observing agent
+    :param vel: ``(..., K, 2)`` velocities
+    :param mask: ``(..., K)``, 0 for absent / dead entities, whose rows come out all zero (``None``: all present)
+    :param extras: ``(..., K, X)`` task columns appended after :data:`ENTITY_DIM` (``None``: none)
+    :return: ``(..., K, ENTITY_DIM + X)`` float32
+    """
+    rel_pos = np.asarray(rel_pos, dtype=np.float32)
+    x, y = rel_pos[..., 0], rel_pos[..., 1]
+    dist = np.sqrt(x * x + y * y)
+    inv = np.divide(1.0, dist, out=np.zeros_like(dist), where=dist > 0)
+    columns = [rel_pos, np.asarray(vel, dtype=np.float32), dist[..., None], rel_pos * inv[..., None]]
+    if extras is not None:
+        columns.append(np.asarray(extras, dtype=np.float32))
+    rows = np.concatenate(columns, axis=-1)
+    if mask is not None:
+        rows *= np.asarray(mask, dtype=np.float32)[..., None]
+    return rows
 
 
 def team_size(space: spaces.Space) -> int:

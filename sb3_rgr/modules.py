@@ -43,15 +43,15 @@ def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tens
 
 
 def self_as_entity(self_obs: th.Tensor, entity_dim: int) -> th.Tensor:
-    """The agent's own state as an entity row of its own frame: zero relative position, then its
-    remaining state features (velocity first), zero-padded or cut to ``entity_dim``.
+    """The agent's own state as an entity row of its own frame: zero relative position, its velocity
+    (``self[2:4]``, zeros when the self row has none), and zero in every further column (distance and
+    direction to itself are zero; task extras are not derivable from ``self`` in general).
 
     :param self_obs: ``(R, F_s)``
     :return: ``(R, F_e)``
     """
-    rest = self_obs[:, 2:entity_dim]
-    pad = entity_dim - 2 - rest.shape[1]
-    return F.pad(rest, (2, pad))
+    vel = self_obs[:, 2 : min(4, entity_dim)]
+    return F.pad(vel, (2, entity_dim - 2 - vel.shape[1]))
 
 
 def mlp(in_dim: int, out_dim: int) -> nn.Sequential:
@@ -209,10 +209,14 @@ class StatePredictor(nn.Module):
 class OpponentLSTM(nn.Module):
     """Opponent-level representation ``h^r_i``: an LSTM over the alive opponents' rows.
 
-    Alive rows are moved to the front in index order (a stable sort on the mask) and the whole batch
-    goes through one ``nn.LSTM`` call, cut to the longest alive sequence of the batch; since an LSTM is
-    causal, the output at the last alive row is exactly the encoding of the alive rows alone, whatever
-    the padding behind it. It is zero when no opponent is alive.
+    An LSTM depends on the order of its input, and slot order carries no meaning (slot ``j`` is just
+    opponent ``j``), so the alive rows are fed in the order of ``order_key`` (the extractor passes each
+    opponent's distance to the agent: nearest first, the order in which a pursuer cares about them) or in
+    slot order when no key is given; dead rows go behind. The whole batch goes through one ``nn.LSTM``
+    call, cut to the longest alive sequence of the batch; since an LSTM is causal, the output at the last
+    alive row is exactly the encoding of the alive rows alone, whatever the padding behind it. It is zero
+    when no opponent is alive. Only the LSTM's input is reordered: ``h_opp`` and everything computed from
+    it per slot (the state predictions) keep the slot order.
 
     :param hidden_dim: ``d``, the input size
     :param state_dim: the LSTM's state size, that of ``h^r`` (``d`` when ``None``)
@@ -226,25 +230,32 @@ class OpponentLSTM(nn.Module):
         super().__init__()
         self.lstm = nn.LSTM(hidden_dim, hidden_dim if state_dim is None else state_dim, batch_first=True)
 
-    def forward(self, h_opp: th.Tensor, opponents_mask: th.Tensor) -> th.Tensor:
+    def forward(
+        self, h_opp: th.Tensor, opponents_mask: th.Tensor, order_key: th.Tensor | None = None
+    ) -> th.Tensor:
         """
         :param h_opp: ``(R, M, d)``
         :param opponents_mask: ``(R, M)``
+        :param order_key: ``(R, M)``, alive rows enter the LSTM by increasing key (``None``: slot order)
         :return: ``(R, state_dim)``
         """
         alive = opponents_mask.bool()
         n_alive = alive.sum(dim=1)
         all_alive = bool(alive.all())
-        if all_alive:
-            packed = h_opp  # nothing to compact: every opponent alive
+        rows, n_slots, dim = h_opp.shape
+        if order_key is None and all_alive:
+            packed = h_opp  # nothing to compact or reorder
         else:
-            rows, n_slots, dim = h_opp.shape
             longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
-            order = th.argsort((~alive).to(th.int8), dim=1, stable=True)[:, :longest]
+            if order_key is None:
+                order = th.argsort((~alive).to(th.int8), dim=1, stable=True)
+            else:
+                order = th.argsort(order_key.detach().masked_fill(~alive, float("inf")), dim=1, stable=True)
+            order = order[:, :longest]
             # Whole d-rows picked by flat index: 3x cheaper than an element-wise gather (and its scatter
             # backward) with the index expanded over d.
             order = order + n_slots * th.arange(rows, device=order.device)[:, None]
-            packed = h_opp.reshape(rows * n_slots, dim).index_select(0, order.reshape(-1)).view(rows, longest, dim)
+            packed = h_opp.reshape(rows * n_slots, dim).index_select(0, order.reshape(-1)).view(rows, -1, dim)
         if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
             out, _ = self.lstm(packed)
         else:

@@ -1,4 +1,5 @@
-"""``RGRPolicy``: an SB3 actor-critic policy on top of :class:`~sb3_rgr.extractor.RGRExtractor`."""
+"""Actor-critic policies on the entity layout: ``RGRPolicy`` (CPF-RGR / TRANSFER, on
+:class:`~sb3_rgr.extractor.RGRExtractor`) and ``EntityMLPPolicy`` (the MLP baseline), both on ``TeamPolicy``."""
 
 from __future__ import annotations
 
@@ -14,121 +15,52 @@ from torch import nn
 from sb3_rgr import layout
 from sb3_rgr.distributions import FastCategoricalDistribution
 from sb3_rgr.extractor import RGRExtractor
+from sb3_rgr.flat import EntityMLPExtractor
 
-EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph")
+EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order")
 
 
-class RGRPolicy(ActorCriticPolicy):
-    """Actor-critic policy for the entity layout with parameter sharing across agents.
+def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
+    if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
+        # SB3's Adam default plus the fused kernel: the for-loop Adam costs 5x more per step on CPU.
+        return {"eps": 1e-5, "fused": True}
+    return optimizer_kwargs
 
-    The extractor's per-agent output ``[m_i, h^c_i]`` feeds SB3's usual heads (``net_arch``, then a
-    categorical action head and a scalar value head). SB3's ``forward`` / ``evaluate_actions`` /
-    ``predict`` keep their signatures; ``forward_with_predictions`` and
-    ``evaluate_actions_with_predictions`` also return the opponent position predictions that
-    :class:`~sb3_rgr.rgr_ppo.RGRPPO` needs for its loss and intrinsic reward.
 
-    Initialisation: with ``ortho_init=True`` SB3 applies orthogonal init to every Linear of the
-    features extractor too; this policy then restores the extractor's own init
-    (:meth:`RGRExtractor.reset_parameters`), while the MLP and the action / value heads keep SB3's
-    orthogonal init (gains sqrt(2), 0.01 and 1). The re-init happens in place, after SB3 built the
-    optimizer over the same parameter objects, and no module is added after ``_build``.
+class TeamPolicy(ActorCriticPolicy):
+    """What :class:`~sb3_rgr.rgr_ppo.RGRPPO` needs of a policy on the entity layout, for any features extractor
+    with a ``forward_with_predictions(obs) -> (features, predictions or None)`` method: SB3's ``forward`` /
+    ``evaluate_actions`` / ``predict`` plus variants that also return the opponent predictions, and a
+    categorical head without torch's slow short-axis softmax. Subclasses choose the extractor.
 
     :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
-    :param action_space: the agents' action space (Discrete in the tasks of this project)
+    :param action_space: the agents' action space
     :param lr_schedule: learning-rate schedule
-    :param net_arch: hidden layers of the policy / value MLPs on top of the extractor;
-        ``None`` gives ``dict(pi=[hidden_dim], vf=[hidden_dim])``
-    :param activation_fn: activation of those MLPs
-    :param ortho_init: SB3's orthogonal init of the MLP and heads (the extractor keeps its own)
-    :param hidden_dim: extractor latent size ``d``
-    :param lstm_dim: state size of the opponent LSTM (``None``: ``d // 2``)
-    :param n_heads: team attention heads
-    :param n_hops: communication hops ``K``
-    :param comm_range: communication radius (``None``: unlimited)
-    :param opponent_graph: ``True`` for CPF-RGR, ``False`` for the TRANSFER baseline
-    :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
-    :param features_extractor_kwargs: further extractor arguments (not the five above)
-    :param share_features_extractor: one extractor for actor and critic; when ``False`` the
-        predictions come from the actor's extractor
-    :param optimizer_class: the optimizer
-    :param optimizer_kwargs: its arguments (``None`` with Adam: ``eps=1e-5`` as in SB3, and the fused kernel)
-    :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
+    :param kwargs: :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.Tanh,
-        ortho_init: bool = True,
-        hidden_dim: int = 32,
-        lstm_dim: int | None = None,
-        n_heads: int = 1,
-        n_hops: int = 3,
-        comm_range: float | None = None,
-        opponent_graph: bool = True,
-        features_extractor_class: type[RGRExtractor] = RGRExtractor,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        share_features_extractor: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        **kwargs: Any,
-    ):
+    def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule: Schedule,
+                 **kwargs: Any):
         layout.check_space(observation_space)
-        if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
-            # SB3's Adam default plus the fused kernel: the for-loop Adam costs 5x more per step on CPU.
-            optimizer_kwargs = {"eps": 1e-5, "fused": True}
-        features_extractor_kwargs = dict(features_extractor_kwargs or {})
-        clash = sorted(set(features_extractor_kwargs) & set(EXTRACTOR_KEYS))
-        if clash:
-            raise ValueError(f"pass {clash} as RGRPolicy arguments (policy_kwargs), not in features_extractor_kwargs")
-        self.extractor_sizes = dict(
-            hidden_dim=hidden_dim,
-            lstm_dim=lstm_dim,
-            n_heads=n_heads,
-            n_hops=n_hops,
-            comm_range=comm_range,
-            opponent_graph=opponent_graph,
-        )
-        if net_arch is None:
-            net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
-        super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=net_arch,
-            activation_fn=activation_fn,
-            ortho_init=ortho_init,
-            features_extractor_class=features_extractor_class,
-            features_extractor_kwargs={**features_extractor_kwargs, **self.extractor_sizes},
-            share_features_extractor=share_features_extractor,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            **kwargs,
-        )
+        kwargs["optimizer_kwargs"] = _adam_kwargs(kwargs.get("optimizer_class", th.optim.Adam),
+                                                  kwargs.get("optimizer_kwargs"))
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
     @property
     def opponent_graph(self) -> bool:
-        """Whether the extractor reasons about opponents and predicts them (CPF-RGR)."""
-        return self.extractor_sizes["opponent_graph"]
+        """Whether the policy predicts the opponents (CPF-RGR)."""
+        return False
+
+    def size_kwargs(self) -> dict[str, Any]:
+        """Constructor arguments that the policy derived from the training scenario's sizes; the algorithm adds
+        them to its ``policy_kwargs`` so that a model saved and rebuilt for another team size keeps them."""
+        return {}
 
     def _build(self, lr_schedule: Schedule) -> None:
         if type(self.action_dist) is CategoricalDistribution:
             # Same action net and values, without torch's slow short-axis softmax (see distributions.py).
             self.action_dist = FastCategoricalDistribution(self.action_dist.action_dim)
         super()._build(lr_schedule)
-        if self.ortho_init:
-            self.pi_features_extractor.reset_parameters()
-            if not self.share_features_extractor:
-                self.vf_features_extractor.reset_parameters()
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        extra = {k: v for k, v in self.features_extractor_kwargs.items() if k not in EXTRACTOR_KEYS}
-        data.update(self.extractor_sizes, features_extractor_kwargs=extra)
-        return data
 
     def _features_and_predictions(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """Actor latent, critic latent and opponent predictions from one pass over the extractor(s)."""
@@ -187,6 +119,166 @@ class RGRPolicy(ActorCriticPolicy):
     def predict_opponents(self, obs: PyTorchObs) -> th.Tensor | None:
         """Predicted next opponent positions ``(R, M, 2)`` in each agent's frame (``None`` for TRANSFER)."""
         return self.pi_features_extractor.forward_with_predictions(self._preprocess(obs))[1]
+
+
+
+class RGRPolicy(TeamPolicy):
+    """Actor-critic policy for the entity layout with parameter sharing across agents.
+
+    The extractor's per-agent output ``[m_i, h^c_i]`` feeds SB3's usual heads (``net_arch``, then a
+    categorical action head and a scalar value head). SB3's ``forward`` / ``evaluate_actions`` /
+    ``predict`` keep their signatures; ``forward_with_predictions`` and
+    ``evaluate_actions_with_predictions`` also return the opponent position predictions that
+    :class:`~sb3_rgr.rgr_ppo.RGRPPO` needs for its loss and intrinsic reward.
+
+    Initialisation: with ``ortho_init=True`` SB3 applies orthogonal init to every Linear of the
+    features extractor too; this policy then restores the extractor's own init
+    (:meth:`RGRExtractor.reset_parameters`), while the MLP and the action / value heads keep SB3's
+    orthogonal init (gains sqrt(2), 0.01 and 1). The re-init happens in place, after SB3 built the
+    optimizer over the same parameter objects, and no module is added after ``_build``.
+
+    :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
+    :param action_space: the agents' action space (Discrete in the tasks of this project)
+    :param lr_schedule: learning-rate schedule
+    :param net_arch: hidden layers of the policy / value MLPs on top of the extractor;
+        ``None`` gives ``dict(pi=[hidden_dim], vf=[hidden_dim])``
+    :param activation_fn: activation of those MLPs
+    :param ortho_init: SB3's orthogonal init of the MLP and heads (the extractor keeps its own)
+    :param hidden_dim: extractor latent size ``d``
+    :param lstm_dim: state size of the opponent LSTM (``None``: ``d // 2``)
+    :param n_heads: team attention heads
+    :param n_hops: communication hops ``K``
+    :param comm_range: communication radius (``None``: unlimited)
+    :param opponent_graph: ``True`` for CPF-RGR, ``False`` for the TRANSFER baseline
+    :param lstm_order: ``"nearest"``: the opponent LSTM reads the alive opponents nearest-first; ``"index"``: slot order
+    :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
+    :param features_extractor_kwargs: further extractor arguments (not the seven above)
+    :param share_features_extractor: one extractor for actor and critic; when ``False`` the
+        predictions come from the actor's extractor
+    :param optimizer_class: the optimizer
+    :param optimizer_kwargs: its arguments (``None`` with Adam: ``eps=1e-5`` as in SB3, and the fused kernel)
+    :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        ortho_init: bool = True,
+        hidden_dim: int = 32,
+        lstm_dim: int | None = None,
+        n_heads: int = 1,
+        n_hops: int = 3,
+        comm_range: float | None = None,
+        opponent_graph: bool = True,
+        lstm_order: str = "nearest",
+        features_extractor_class: type[RGRExtractor] = RGRExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        share_features_extractor: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ):
+        features_extractor_kwargs = dict(features_extractor_kwargs or {})
+        clash = sorted(set(features_extractor_kwargs) & set(EXTRACTOR_KEYS))
+        if clash:
+            raise ValueError(f"pass {clash} as RGRPolicy arguments (policy_kwargs), not in features_extractor_kwargs")
+        self.extractor_sizes = dict(
+            hidden_dim=hidden_dim,
+            lstm_dim=lstm_dim,
+            n_heads=n_heads,
+            n_hops=n_hops,
+            comm_range=comm_range,
+            opponent_graph=opponent_graph,
+            lstm_order=lstm_order,
+        )
+        if net_arch is None:
+            net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            ortho_init=ortho_init,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs={**features_extractor_kwargs, **self.extractor_sizes},
+            share_features_extractor=share_features_extractor,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            **kwargs,
+        )
+
+    @property
+    def opponent_graph(self) -> bool:
+        """Whether the extractor reasons about opponents and predicts them (CPF-RGR)."""
+        return self.extractor_sizes["opponent_graph"]
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        if self.ortho_init:
+            self.pi_features_extractor.reset_parameters()
+            if not self.share_features_extractor:
+                self.vf_features_extractor.reset_parameters()
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        extra = {k: v for k, v in self.features_extractor_kwargs.items() if k not in EXTRACTOR_KEYS}
+        data.update(self.extractor_sizes, features_extractor_kwargs=extra)
+        return data
+
+
+
+class EntityMLPPolicy(TeamPolicy):
+    """The MLP baseline: plain shared-parameter PPO over the flattened entity rows (no graph, no communication).
+
+    :class:`~sb3_rgr.flat.EntityMLPExtractor` flattens ``[self, allies, opponents]`` nearest-first and SB3's
+    ``net_arch`` MLP (default two layers of 64, tanh, orthogonal init) feeds the action and value heads.
+
+    :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
+    :param action_space: the agents' action space
+    :param lr_schedule: learning-rate schedule
+    :param net_arch: hidden layers (``None``: ``[64, 64]`` for the actor and the critic each, as SB3's MlpPolicy)
+    :param ally_slots: teammate slots of the flat vector (``None``: the training scenario's ``N - 1``)
+    :param opponent_slots: opponent slots (``None``: the training scenario's ``M``)
+    :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        ally_slots: int | None = None,
+        opponent_slots: int | None = None,
+        **kwargs: Any,
+    ):
+        n_agents, n_opponents = layout.check_space(observation_space)
+        # The slot counts are fixed here and saved, so a model loaded for another team size keeps its input width.
+        self.slots = dict(
+            ally_slots=n_agents - 1 if ally_slots is None else ally_slots,
+            opponent_slots=n_opponents if opponent_slots is None else opponent_slots,
+        )
+        kwargs.pop("features_extractor_class", None)
+        kwargs.pop("features_extractor_kwargs", None)
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch=[64, 64] if net_arch is None else net_arch,
+            features_extractor_class=EntityMLPExtractor, features_extractor_kwargs=self.slots, **kwargs,
+        )
+
+    def size_kwargs(self) -> dict[str, Any]:
+        return dict(self.slots)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.pop("features_extractor_class", None)
+        data.pop("features_extractor_kwargs", None)
+        data.update(self.slots)
+        return data
 
 
 MultiInputRGRPolicy = RGRPolicy

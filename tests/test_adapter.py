@@ -35,11 +35,16 @@ def test_simple_tag_observations_follow_the_layout():
         np.testing.assert_allclose(o[layout.SELF], np.r_[me.state.p_pos, me.state.p_vel], atol=1e-6)
         mates = [agents[f"adversary_{j}"] for j in range(3) if j != i]
         np.testing.assert_allclose(o[layout.ALLIES][:, :2], [m.state.p_pos - me.state.p_pos for m in mates], atol=1e-6)
-        assert np.all(o[layout.ALLIES][:, 2:] == 0)  # simple_tag does not show adversary velocities
+        assert np.all(o[layout.ALLIES][:, layout.VEL] == 0)  # simple_tag does not show adversary velocities
+        rel = o[layout.ALLIES][:, :2]
+        np.testing.assert_allclose(o[layout.ALLIES], layout.entity_rows(rel, np.zeros_like(rel)))
         prey = [agents[f"agent_{g}"] for g in range(2)]
         prey_rel = [p.state.p_pos - me.state.p_pos for p in prey]
         np.testing.assert_allclose(o[layout.OPPONENTS][:, :2], prey_rel, atol=1e-6)
-        np.testing.assert_allclose(o[layout.OPPONENTS][:, 2:], [p.state.p_vel for p in prey], atol=1e-6)
+        np.testing.assert_allclose(o[layout.OPPONENTS][:, layout.VEL], [p.state.p_vel for p in prey], atol=1e-6)
+        dist = np.linalg.norm(prey_rel, axis=-1)
+        np.testing.assert_allclose(o[layout.OPPONENTS][:, layout.DIST], dist, atol=1e-5)
+        np.testing.assert_allclose(o[layout.OPPONENTS][:, layout.DIR], prey_rel / dist[:, None], atol=1e-5)
         assert np.all(o[layout.OPPONENTS_MASK] == 1) and np.all(o[layout.ALLIES_MASK] == 1)
         assert adapter.observation_space(f"adversary_{i}").contains(o)
 
@@ -88,7 +93,7 @@ def test_supersuit_vec_env_trains_with_rgrppo_and_seeds_without_env_seed():
     with pytest.raises(AttributeError):
         venv.seed(0)  # SuperSuit's trap: ConcatVecEnv has no seed()
     obs = venv.reset()
-    assert obs[layout.OPPONENTS].shape == (6, 1, 4)
+    assert obs[layout.OPPONENTS].shape == (6, 1, layout.ENTITY_DIM)
     keys = obs[layout.TEAM][:, 0].reshape(2, 3)
     assert np.all(keys == keys[:, :1]) and keys[0, 0] != keys[1, 0]  # unseeded copies still differ
 

@@ -47,7 +47,8 @@ def test_every_paper_size_steps(task):
         assert venv.num_envs == 3 * n
         assert layout.check_space(venv.observation_space) == (n, m)
         obs, rewards, _ = rollout(venv, 5)
-        assert obs[-1][layout.OPPONENTS].shape == (3 * n, m, 4)
+        width = layout.ENTITY_DIM + (task == "defender-attacker")  # its extra column: distance to the base
+        assert obs[-1][layout.OPPONENTS].shape == (3 * n, m, width)
         assert np.isfinite(rewards).all()
         for o in obs:
             assert venv.observation_space.contains({k: v[0] for k, v in o.items()})

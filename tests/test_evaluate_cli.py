@@ -31,6 +31,8 @@ def runs(tmp_path_factory):
     made = {
         "pp-cpf": ["--task", "predator-prey", "--method", "cpf-rgr", "--agents", "3", "--opponents", "2"],
         "pp-transfer": ["--task", "predator-prey", "--method", "transfer", "--agents", "3", "--opponents", "2"],
+        "pp-mlp": ["--task", "predator-prey", "--method", "mlp", "--agents", "3", "--opponents", "2", "--reward",
+                   "team"],
         "da-cpf": ["--task", "defender-attacker", "--method", "cpf-rgr", "--backend", "supersuit"],
     }
     for name, args in made.items():
@@ -66,13 +68,14 @@ def test_round_trip_defender_attacker_on_another_team_size(runs, tmp_path):
 
 
 def test_generalize_puts_methods_side_by_side(runs, tmp_path):
-    _run("evaluate.py", str(runs / "pp-cpf"), str(runs / "pp-transfer"), "--generalize", "--episodes", "3",
-         "--n-envs", "3", "--no-references", "--out-dir", str(tmp_path))
+    _run("evaluate.py", str(runs / "pp-cpf"), str(runs / "pp-transfer"), str(runs / "pp-mlp"), "--generalize",
+         "--episodes", "3", "--n-envs", "3", "--no-references", "--out-dir", str(tmp_path))
     rows = _rows(tmp_path / "generalization.json")
     scenarios = ["3v1", "3v2", "3v3", "3v4", "2v2", "4v2"]
     assert sorted((r["scenario"], r["policy"]) for r in rows) == sorted(
-        (s, p) for s in scenarios for p in ("CPF-RGR", "TRANSFER")
+        (s, p) for s in scenarios for p in ("CPF-RGR", "TRANSFER", "MLP")
     )
+    assert {r["method"] for r in rows if r["policy"] == "MLP"} == {"mlp"}
     lines = (tmp_path / "generalization.md").read_text().splitlines()
     assert "CPF-RGR (trained 3v2) SR %" in lines[2] and "TRANSFER (trained 3v2) SR %" in lines[2]
     assert [line.split("|")[1].strip() for line in lines[4:]] == [

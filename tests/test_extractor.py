@@ -30,11 +30,14 @@ def team_obs(agent_pos, agent_vel, opp_pos, opp_vel, alive, keys=None) -> dict[s
     if keys is None:
         keys = th.arange(b, dtype=th.float32)
     team = th.stack([keys, th.zeros(b)], dim=-1)
+    allies = th.from_numpy(layout.entity_rows(allies[..., :2].numpy(), allies[..., 2:].numpy()))
+    opponents = th.from_numpy(layout.entity_rows(opponents[..., :2].numpy(), opponents[..., 2:].numpy()))
+    width = layout.ENTITY_DIM
     return {
         layout.SELF: own.reshape(b * n, 4),
-        layout.ALLIES: allies.reshape(b * n, n - 1, 4),
+        layout.ALLIES: allies.reshape(b * n, n - 1, width),
         layout.ALLIES_MASK: th.ones(b * n, n - 1),
-        layout.OPPONENTS: opponents.reshape(b * n, m, 4),
+        layout.OPPONENTS: opponents.reshape(b * n, m, width),
         layout.OPPONENTS_MASK: alive.repeat_interleave(n, dim=0),
         layout.TEAM: team.repeat_interleave(n, dim=0),
     }
@@ -140,11 +143,17 @@ def test_opponent_permutation_invariance_where_promised():
     permuted = team_obs(pos, vel, opp_pos[:, perm], opp_vel[:, perm], alive[:, perm])
     transfer = RGRExtractor(layout.make_space(3, 4), opponent_graph=False, **SMALL)
     assert th.allclose(transfer(permuted), transfer(obs), atol=1e-5)
-    # CPF-RGR: predictions follow their opponent (the LSTM reads in index order, so features may not)
+    # CPF-RGR: the LSTM reads nearest-first, so the features ignore the slot order too, and every prediction
+    # stays with its own opponent (slot j of the output is opponent j of the input: the target's identity)
     rgr = RGRExtractor(layout.make_space(3, 4), **SMALL)
-    p = rgr.forward_with_predictions(obs)[1]
-    p2 = rgr.forward_with_predictions(permuted)[1]
+    f, p = rgr.forward_with_predictions(obs)
+    f2, p2 = rgr.forward_with_predictions(permuted)
+    assert th.allclose(f2, f, atol=1e-5)
     assert th.allclose(p2, p[:, perm], atol=1e-5)
+    # in slot order the LSTM does see the permutation
+    indexed = RGRExtractor(layout.make_space(3, 4), lstm_order="index", **SMALL)
+    indexed.load_state_dict(rgr.state_dict())
+    assert not th.allclose(indexed(permuted), indexed(obs), atol=1e-4)
 
 
 def test_communication_range_cuts_far_teammates():

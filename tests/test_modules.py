@@ -47,7 +47,8 @@ def test_masked_softmax_zero_weight_and_all_masked_rows():
 def test_self_as_entity_zero_position_then_velocity():
     s = th.tensor([[1.0, 2.0, 3.0, 4.0, 5.0]])
     assert th.equal(self_as_entity(s, 4), th.tensor([[0.0, 0.0, 3.0, 4.0]]))
-    assert th.equal(self_as_entity(s, 6), th.tensor([[0.0, 0.0, 3.0, 4.0, 5.0, 0.0]]))
+    # distance / direction to itself and the task extras are zero, whatever else the self row holds
+    assert th.equal(self_as_entity(s, 7), th.tensor([[0.0, 0.0, 3.0, 4.0, 0.0, 0.0, 0.0]]))
     assert th.equal(self_as_entity(s[:, :2], 4), th.zeros(1, 4))
 
 

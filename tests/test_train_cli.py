@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rgr_cli.config import TrainArgs  # noqa: E402
+from sb3_rgr import layout  # noqa: E402
 
 th.set_num_threads(1)
 
@@ -63,6 +64,8 @@ def test_help_lists_every_option():
     (["--total-timesteps", "-64"], "--total-timesteps must be > 0, got -64"),
     (["--total-timesteps", "100", "--n-envs", "8"], "must be a multiple of --n-envs"),
     (["--curriculum", "5v2,big"], "write it as AGENTSvOPPONENTS"),
+    (["--method", "gnn"], "invalid choice 'gnn' for argument '--method'"),
+    (["--reward", "shared"], "invalid choice 'shared' for argument '--reward'"),
 ])
 def test_bad_values_exit_with_one_line(args, reason):
     result = train(*args)
@@ -86,7 +89,7 @@ def test_curriculum_stage_two_starts_from_stage_one_weights(tmp_path):
     stage1 = model_data(run / "stages" / "stage1_2v1.zip")["policy"]
     final = model_data(run / "model.zip")
     stage2 = final["policy"]
-    assert final["data"]["observation_space"]["allies"].shape == (2, 4)  # built for 3 agents
+    assert final["data"]["observation_space"]["allies"].shape == (2, layout.ENTITY_DIM)  # built for 3 agents
     assert final["data"]["num_timesteps"] == 32 * 3 and trainer_state(run / "model.zip")["steps"] == 64
     from rgr_cli.config import Scenario
     from rgr_cli.model import build_model, make_env

@@ -1,7 +1,7 @@
 """Policy aliases of RGRPPO (sb3-contrib style)."""
 
-from sb3_rgr.policies import MultiInputRGRPolicy, RGRPolicy
+from sb3_rgr.policies import EntityMLPPolicy, MultiInputRGRPolicy, RGRPolicy
 
 MultiInputPolicy = MultiInputRGRPolicy
 
-__all__ = ["MultiInputPolicy", "RGRPolicy"]
+__all__ = ["EntityMLPPolicy", "MultiInputPolicy", "RGRPolicy"]

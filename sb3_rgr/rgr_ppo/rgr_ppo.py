@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from sb3_rgr import layout
 from sb3_rgr.intrinsic import IntrinsicReward, prediction_loss, step_targets
-from sb3_rgr.policies import RGRPolicy
+from sb3_rgr.policies import EntityMLPPolicy, RGRPolicy, TeamPolicy
 from sb3_rgr.rgr_ppo.buffers import TeamDictRolloutBuffer
 from sb3_rgr.transfer import load_into
 
@@ -59,7 +59,8 @@ class RGRPPO(PPO):
     paper (``vf_coef=0.5``, ``ent_coef=0.01``, ``n_steps=128``) and TRANSFER's code where the paper is
     silent (lr 1e-4, 4 epochs, 32 minibatches, GAE 0.95, clip 0.2, max grad norm 0.5).
 
-    :param policy: ``"RGRPolicy"`` (or the class)
+    :param policy: ``"RGRPolicy"`` (CPF-RGR / TRANSFER), ``"EntityMLPPolicy"`` (the MLP baseline) or a
+        :class:`~sb3_rgr.policies.TeamPolicy` subclass
     :param env: the team VecEnv
     :param batch_size: minibatch size in agent rows, a multiple of the team size ``N``; ``None`` gives
         one 32nd of the rollout rounded down to whole teams
@@ -72,13 +73,14 @@ class RGRPPO(PPO):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "RGRPolicy": RGRPolicy,
         "MultiInputPolicy": RGRPolicy,
+        "EntityMLPPolicy": EntityMLPPolicy,
     }
-    policy: RGRPolicy
+    policy: TeamPolicy
     rollout_buffer: TeamDictRolloutBuffer
 
     def __init__(
         self,
-        policy: str | type[RGRPolicy],
+        policy: str | type[TeamPolicy],
         env: GymEnv | str,
         learning_rate: float | Schedule = 1e-4,
         n_steps: int = 128,
@@ -158,6 +160,8 @@ class RGRPPO(PPO):
             )
         self.intrinsic = IntrinsicReward(self.beta, self.intrinsic_sign)
         super()._setup_model()
+        # Saved with the model, so that load_for_env rebuilds the same input width on another team size.
+        self.policy_kwargs = {**self.policy_kwargs, **self.policy.size_kwargs()}
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed python, numpy, torch, the action space and the env (see :func:`seed_vec_env`)."""

@@ -1,0 +1,82 @@
+"""The MLP baseline's features: the entity rows flattened into one vector, nearest first."""
+
+from __future__ import annotations
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch.nn import functional as F
+
+from sb3_rgr import layout
+
+
+def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tensor, th.Tensor]:
+    """The ``slots`` present entities nearest to the agent, nearest first, zero-padded.
+
+    :param rows: ``(R, K, F_e)`` entity rows, relative position first
+    :param mask: ``(R, K)``
+    :param slots: how many rows to keep (more than ``K``: zero rows with mask 0 are appended)
+    :return: ``(R, slots, F_e)`` and ``(R, slots)``
+    """
+    n_rows, n_entities, width = rows.shape
+    if n_entities < slots:
+        rows = F.pad(rows, (0, 0, 0, slots - n_entities))
+        mask = F.pad(mask, (0, slots - n_entities))
+        n_entities = slots
+    present = mask > 0
+    key = (rows[..., 0].square() + rows[..., 1].square()).masked_fill(~present, float("inf"))
+    order = th.argsort(key, dim=1, stable=True)[:, :slots]
+    kept = th.gather(mask, 1, order)
+    picked = th.gather(rows, 1, order[..., None].expand(n_rows, slots, width))
+    return picked * kept[..., None], kept
+
+
+class EntityMLPExtractor(BaseFeaturesExtractor):
+    """``[self, allies, opponents]`` as one flat vector for a plain MLP (the ``--method mlp`` baseline).
+
+    Teammates and opponents are sorted nearest-first (present / alive ones first), each row followed by
+    its mask, so a slot means "the k-th nearest" rather than an arbitrary index. The number of slots is
+    fixed when the model is built (by default the training scenario's ``N - 1`` and ``M``): on another
+    team size the nearest ones fill the slots, missing ones are zero rows with mask 0, so a trained MLP
+    still runs (without any claim that it generalises). It has no parameters; SB3's ``net_arch`` MLP
+    sits on top.
+
+    :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
+    :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
+    :param opponent_slots: opponent slots (``None``: the space's ``M``)
+    """
+
+    def __init__(self, observation_space: spaces.Dict, ally_slots: int | None = None,
+                 opponent_slots: int | None = None):
+        n_agents, n_opponents = layout.check_space(observation_space)
+        self.ally_slots = n_agents - 1 if ally_slots is None else ally_slots
+        self.opponent_slots = n_opponents if opponent_slots is None else opponent_slots
+        if self.ally_slots < 0 or self.opponent_slots < 1:
+            raise ValueError(f"need ally_slots >= 0 and opponent_slots >= 1, got {ally_slots}, {opponent_slots}")
+        self_dim = observation_space[layout.SELF].shape[0]
+        self.entity_dim = observation_space[layout.OPPONENTS].shape[1]
+        features = self_dim + (self.ally_slots + self.opponent_slots) * (self.entity_dim + 1)
+        super().__init__(observation_space, features_dim=features)
+
+    def reset_parameters(self) -> None:
+        """Nothing to initialise (the MLP on top is SB3's)."""
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        return self.forward_with_predictions(observations)[0]
+
+    def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, None]:
+        """
+        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...
+        :return: ``(R, features_dim)`` and no opponent predictions
+        """
+        self_obs = observations[layout.SELF]
+        parts = [self_obs]
+        for key, mask_key, slots in (
+            (layout.ALLIES, layout.ALLIES_MASK, self.ally_slots),
+            (layout.OPPONENTS, layout.OPPONENTS_MASK, self.opponent_slots),
+        ):
+            if slots == 0:
+                continue
+            rows, mask = nearest_slots(observations[key], observations[mask_key], slots)
+            parts.append(th.cat([rows, mask[..., None]], dim=-1).flatten(1))
+        return th.cat(parts, dim=-1), None
