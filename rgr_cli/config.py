@@ -23,6 +23,8 @@ PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker"]
 
 TASK_NAMES: tuple[str, ...] = ("predator-prey", "defender-attacker")
 REWARD_NAMES: tuple[str, ...] = ("team", "individual")
+# Measured with pilot runs (docs/cli.md): per-agent credit pays in predator-prey, the team reward in defender-attacker.
+TASK_REWARDS = {"predator-prey": "individual", "defender-attacker": "team"}
 METHOD_NAMES: tuple[str, ...] = ("cpf-rgr", "transfer", "mlp")
 METHOD_LABELS = {
     "cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "mlp": "MLP", "greedy": "Greedy (scripted)", "random": "Random",
@@ -64,7 +66,7 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 25 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 2.5M environment steps (about 25 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
@@ -83,7 +85,7 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 2_000_000
+    total_timesteps: int | None = 2_500_000
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
@@ -147,10 +149,11 @@ class TrainArgs:
     """Agents farther apart than this do not communicate (None: everyone talks to everyone)."""
     max_cycles: int = 50
     """Episode limit in steps."""
-    reward: Reward = "individual"
+    reward: Reward | None = None
     """Training reward: individual (per-agent credit: own potential-based distance shaping, capture credit to the
-    catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). SR and EL do
-    not depend on it; evaluation tables report MR under --reward of evaluate.py."""
+    catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). None: the one
+    that measured best for the task, individual for predator-prey and team for defender-attacker (docs/cli.md).
+    SR and EL do not depend on it; evaluation tables report MR under the team reward."""
 
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always at the end of a stage)."""
@@ -214,6 +217,11 @@ def preset_defaults(name: str, base: TrainArgs | None = None) -> TrainArgs:
     return dataclasses.replace(base, preset=name, **PRESETS[name])
 
 
+def reward_of(args: TrainArgs) -> str:
+    """The training reward mode of a run (``--reward``, else the task's default)."""
+    return args.reward or TASK_REWARDS[args.task]
+
+
 def stages_of(args: TrainArgs) -> list[Scenario]:
     """The curriculum stages of a run (one stage when --curriculum is empty)."""
     stages = parse_scenarios(args.curriculum)
@@ -236,7 +244,8 @@ def validate_train(args: TrainArgs) -> None:
     """Raise :class:`CLIError` naming the first bad option."""
     _require(args.task in TASK_NAMES, f"unknown task {args.task!r}; choose one of {TASK_NAMES}")
     _require(args.method in METHOD_NAMES, f"unknown method {args.method!r}; choose one of {METHOD_NAMES}")
-    _require(args.reward in REWARD_NAMES, f"unknown reward {args.reward!r}; choose one of {REWARD_NAMES}")
+    _require(args.reward is None or args.reward in REWARD_NAMES,
+             f"unknown reward {args.reward!r}; choose one of {REWARD_NAMES}")
     for name in ("agents", "opponents"):
         value = getattr(args, name)
         _require(value is None or value >= 1, f"--{name} must be >= 1, got {value}")

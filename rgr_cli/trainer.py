@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from . import runs
 from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
-from .config import Scenario, TrainArgs, stages_of
+from .config import Scenario, TrainArgs, reward_of, stages_of
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
 from .model import build_model, make_env, resize_rollout, resolve_device
@@ -156,7 +156,7 @@ class Trainer:
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
-        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=args.reward,
+        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
                        gamma=args.gamma)
         if resuming:
             from sb3_rgr import RGRPPO
