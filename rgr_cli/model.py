@@ -42,6 +42,7 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     return dict(
         hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr",
+        share_features_extractor=args.share_extractor,
     )
 
 

@@ -121,7 +121,6 @@ class TeamPolicy(ActorCriticPolicy):
         return self.pi_features_extractor.forward_with_predictions(self._preprocess(obs))[1]
 
 
-
 class RGRPolicy(TeamPolicy):
     """Actor-critic policy for the entity layout with parameter sharing across agents.
 
