@@ -151,6 +151,9 @@ class TrainArgs:
     """One features extractor for the policy and the value function (cpf-rgr / transfer). Off by default: the
     value loss then cannot swamp the policy's graph features (pilot runs: defender-attacker SR 31 % vs 2 % at 0.3M
     env steps), at about 1.3x the compute of an update."""
+    critic_graph: bool = False
+    """cpf-rgr with its own value extractor: give that one the opponent graph too (off: a TRANSFER-sized value
+    extractor; the policy keeps the whole CPF-RGR model, and only it predicts the opponents)."""
     max_cycles: int = 50
     """Episode limit in steps."""
     reward: Reward | None = None
@@ -207,7 +210,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
-    "reward", "share_extractor",
+    "reward", "share_extractor", "critic_graph",
 )
 
 

@@ -150,6 +150,9 @@ class RGRPolicy(TeamPolicy):
     :param comm_range: communication radius (``None``: unlimited)
     :param opponent_graph: ``True`` for CPF-RGR, ``False`` for the TRANSFER baseline
     :param lstm_order: ``"nearest"``: the opponent LSTM reads the alive opponents nearest-first; ``"index"``: slot order
+    :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
+        extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
+        critic, a fraction of the cost, since only the policy needs the predictions
     :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
     :param features_extractor_kwargs: further extractor arguments (not the seven above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
@@ -174,6 +177,7 @@ class RGRPolicy(TeamPolicy):
         comm_range: float | None = None,
         opponent_graph: bool = True,
         lstm_order: str = "nearest",
+        critic_opponent_graph: bool | None = None,
         features_extractor_class: type[RGRExtractor] = RGRExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         share_features_extractor: bool = True,
@@ -194,6 +198,9 @@ class RGRPolicy(TeamPolicy):
             opponent_graph=opponent_graph,
             lstm_order=lstm_order,
         )
+        self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
+        if self.critic_opponent_graph != opponent_graph and share_features_extractor:
+            raise ValueError("critic_opponent_graph differs from opponent_graph: needs share_features_extractor=False")
         if net_arch is None:
             net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
         super().__init__(
@@ -217,6 +224,10 @@ class RGRPolicy(TeamPolicy):
         return self.extractor_sizes["opponent_graph"]
 
     def _build(self, lr_schedule: Schedule) -> None:
+        if self.critic_opponent_graph != self.opponent_graph:
+            # Replaced before SB3's _build, which initialises the modules and builds the optimizer over them.
+            kwargs = {**self.features_extractor_kwargs, "opponent_graph": self.critic_opponent_graph}
+            self.vf_features_extractor = self.features_extractor_class(self.observation_space, **kwargs)
         super()._build(lr_schedule)
         if self.ortho_init:
             self.pi_features_extractor.reset_parameters()
@@ -226,7 +237,8 @@ class RGRPolicy(TeamPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         extra = {k: v for k, v in self.features_extractor_kwargs.items() if k not in EXTRACTOR_KEYS}
-        data.update(self.extractor_sizes, features_extractor_kwargs=extra)
+        data.update(self.extractor_sizes, critic_opponent_graph=self.critic_opponent_graph,
+                    features_extractor_kwargs=extra)
         return data
 
 

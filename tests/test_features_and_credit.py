@@ -206,3 +206,22 @@ def test_mlp_policy_trains_saves_loads_on_another_size(tmp_path):
     moved = RGRPPO.load_for_env(tmp_path / "mlp.zip", bigger, n_steps=4, batch_size=5)
     assert moved.policy.features_extractor.features_dim == model.policy.features_extractor.features_dim
     assert moved.predict(bigger.reset(), deterministic=True)[0].shape == (10,)
+
+
+def test_transfer_sized_critic_for_cpf_rgr(tmp_path):
+    venv = envs.make_vec_env("predator-prey", 4, 3, 2, seed=0)
+    kwargs = dict(share_features_extractor=False, critic_opponent_graph=False)
+    model = RGRPPO("RGRPolicy", venv, n_steps=8, batch_size=12, n_epochs=1, seed=0, policy_kwargs=kwargs)
+    policy = model.policy
+    assert policy.pi_features_extractor.opponent_graph and not policy.vf_features_extractor.opponent_graph
+    in_optimizer = {id(p) for group in policy.optimizer.param_groups for p in group["params"]}
+    assert all(id(p) in in_optimizer for p in policy.parameters())
+    model.learn(64)
+    assert model.logger.name_to_value["train/pred_loss"] > 0  # the policy's extractor still predicts
+    model.save(tmp_path / "m.zip")
+    loaded = RGRPPO.load(tmp_path / "m.zip", env=venv)
+    assert not loaded.policy.vf_features_extractor.opponent_graph
+    obs = venv.reset()
+    assert th.equal(*(m.policy.predict_values(m.policy.obs_to_tensor(obs)[0]) for m in (model, loaded)))
+    with pytest.raises(ValueError, match="needs share_features_extractor=False"):
+        RGRPPO("RGRPolicy", venv, policy_kwargs=dict(critic_opponent_graph=False))
