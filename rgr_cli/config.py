@@ -66,7 +66,7 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 25 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 25 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
@@ -85,7 +85,7 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 2_000_000
+    total_timesteps: int | None = 1_600_000
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
@@ -148,12 +148,13 @@ class TrainArgs:
     comm_range: float | None = None
     """Agents farther apart than this do not communicate (None: everyone talks to everyone)."""
     share_extractor: bool = False
-    """One features extractor for the policy and the value function (cpf-rgr / transfer). Off by default: the
-    value loss then cannot swamp the policy's graph features (pilot runs: defender-attacker SR 31 % vs 2 % at 0.3M
-    env steps), at about 1.3x the compute of an update."""
-    critic_graph: bool = False
-    """cpf-rgr with its own value extractor: give that one the opponent graph too (off: a TRANSFER-sized value
-    extractor; the policy keeps the whole CPF-RGR model, and only it predicts the opponents)."""
+    """One features extractor for the policy and the value function (cpf-rgr / transfer). Off by default: with its
+    own extractor the value function stops competing with the policy for one representation (pilot runs: SR 27 % vs
+    2 % on predator-prey and 31 % vs 2 % on defender-attacker at 0.3M env steps), at about 1.8x the compute of an
+    update."""
+    critic_graph: bool = True
+    """cpf-rgr with its own value extractor: give that one the opponent graph too (--no-critic-graph: a
+    TRANSFER-sized value extractor, 1.3x faster per update but it learned as slowly as a shared one in a pilot)."""
     max_cycles: int = 50
     """Episode limit in steps."""
     reward: Reward | None = None
