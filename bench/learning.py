@@ -9,6 +9,7 @@ interval, EL, MR, wall time), the mean over seeds per method, whether each run m
     python bench/learning.py --seeds 0 1 2                                   # CPF-RGR pp 5v2, the default run
     python bench/learning.py --task defender-attacker --target-sr 90
     python bench/learning.py --methods transfer mlp --seeds 0 -- --total-timesteps 1000000
+    python bench/learning.py --methods cpf-rgr transfer mlp --report-only    # one table of the finished runs
 
 Runs whose folder already holds an evaluation are reused (pass --fresh to retrain). Wall times are per run; with
 --parallel 2 on a 2-core machine two runs share the cores, so each is slower than it would be alone.
@@ -43,6 +44,12 @@ def launch(folder: Path, task: str, method: str, seed: int, extra: list[str]) ->
     return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
+def wall_seconds(folder: Path) -> float | None:
+    """Wall time of a finished run, start (its config.json, written first) to end (its evaluation, written last)."""
+    start, end = folder / "config.json", folder / "eval" / "results.json"
+    return end.stat().st_mtime - start.stat().st_mtime if start.is_file() and end.is_file() else None
+
+
 def results_of(folder: Path) -> list[dict] | None:
     path = folder / "eval" / "results.json"
     return json.loads(path.read_text()) if path.is_file() else None
@@ -57,19 +64,17 @@ def main() -> int:
     parser.add_argument("--root", default="runs/bench_learning", help="where the run folders go")
     parser.add_argument("--target-sr", type=float, default=95.0, help="SR (%%) every run should reach")
     parser.add_argument("--fresh", action="store_true", help="retrain runs that already have an evaluation")
+    parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
     parser.add_argument("extra", nargs="*", help="train.py options, after --")
     args = parser.parse_args()
     root = ROOT / args.root
 
     jobs = [(m, s) for m in args.methods for s in args.seeds]
     todo = [(m, s) for m, s in jobs if args.fresh or results_of(run_dir(root, args.task, m, s)) is None]
-    running: dict[tuple[str, int], tuple[subprocess.Popen, float]] = {}
-    walls: dict[tuple[str, int], float] = {}
-    wall_file = root / f"{args.task}__walls.json"
-    if wall_file.is_file():
-        for key, seconds in json.loads(wall_file.read_text()).items():
-            method, seed = key.rsplit("|", 1)
-            walls[(method, int(seed))] = seconds
+    if args.report_only:
+        jobs = [(m, s) for m, s in jobs if (m, s) not in todo]
+        todo = []
+    running: dict[tuple[str, int], subprocess.Popen] = {}
     failed = []
     while todo or running:
         while todo and len(running) < args.parallel:
@@ -77,17 +82,14 @@ def main() -> int:
             folder = run_dir(root, args.task, method, seed)
             if folder.exists() and args.fresh:
                 subprocess.run(["rm", "-rf", str(folder)], check=True)
-            running[(method, seed)] = (launch(folder, args.task, method, seed, args.extra), time.monotonic())
+            running[(method, seed)] = launch(folder, args.task, method, seed, args.extra)
         time.sleep(2)
-        for key, (proc, start) in list(running.items()):
+        for key, proc in list(running.items()):
             if proc.poll() is not None:
                 del running[key]
-                walls[key] = time.monotonic() - start
                 if proc.returncode != 0:
                     failed.append(key)
-                print(f"done {key[0]} seed {key[1]}: exit {proc.returncode}, {walls[key] / 60:.1f} min", flush=True)
-        root.mkdir(parents=True, exist_ok=True)
-        wall_file.write_text(json.dumps({f"{m}|{s}": v for (m, s), v in walls.items()}))
+                print(f"done {key[0]} seed {key[1]}: exit {proc.returncode}", flush=True)
 
     lines = [f"{args.task}: train.py {' '.join(args.extra) or '(default run)'}; {describe()}", "",
              "| method | seed | SR % [95% CI] | EL | MR | wall min | SR >= target |",
@@ -102,7 +104,7 @@ def main() -> int:
         row = rows[0]
         greedy = greedy or next((r for r in rows if r["method"] == "greedy"), None)
         per_method.setdefault(method, []).append(row)
-        wall = walls.get((method, seed))
+        wall = wall_seconds(run_dir(root, args.task, method, seed))
         ok = "yes" if row["sr"] >= args.target_sr else "no"
         lines.append(f"| {method} | {seed} | {row['sr']:.1f} [{row['sr_low']:.1f}, {row['sr_high']:.1f}] | "
                      f"{row['el']:.1f} | {row['mr']:.2f} | {'' if wall is None else f'{wall / 60:.1f}'} | {ok} |")
