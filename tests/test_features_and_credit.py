@@ -225,3 +225,11 @@ def test_transfer_sized_critic_for_cpf_rgr(tmp_path):
     assert th.equal(*(m.policy.predict_values(m.policy.obs_to_tensor(obs)[0]) for m in (model, loaded)))
     with pytest.raises(ValueError, match="needs share_features_extractor=False"):
         RGRPPO("RGRPolicy", venv, policy_kwargs=dict(critic_opponent_graph=False))
+
+
+def test_train_reward_default_follows_the_task():
+    from rgr_cli.config import TrainArgs, reward_of
+
+    assert reward_of(TrainArgs()) == "individual"
+    assert reward_of(TrainArgs(task="defender-attacker")) == "team"
+    assert reward_of(TrainArgs(task="defender-attacker", reward="individual")) == "individual"
