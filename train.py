@@ -1,6 +1,6 @@
-"""Train CPF-RGR or TRANSFER on predator-prey or defender-attacker, then print the MR / SR / EL table.
+"""Train CPF-RGR, TRANSFER or the MLP baseline on predator-prey or defender-attacker, then print the MR / SR / EL table.
 
-    python train.py                                   # CPF-RGR, predator-prey 5v2, about 25 minutes on CPU
+    python train.py                                   # CPF-RGR, predator-prey 5v2, about 30 minutes on CPU
     python train.py --method transfer --task defender-attacker --agents 3 --opponents 5
     python train.py --preset paper-predator-prey      # the paper's curriculum 5v2 -> ... -> 20v6
     python train.py --run-dir runs/x --resume         # continue a killed run from its newest checkpoint

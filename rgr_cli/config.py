@@ -64,9 +64,9 @@ def parse_scenarios(text: str) -> list[Scenario]:
 
 @dataclass
 class TrainArgs:
-    """Train CPF-RGR or TRANSFER on predator-prey or defender-attacker.
+    """Train CPF-RGR, TRANSFER or the MLP baseline on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 25 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 30 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
