@@ -62,8 +62,7 @@ def clone(model, obs: dict, actions: np.ndarray, n_agents: int, epochs: int, tea
 
 
 def accuracy(model, obs: dict, actions: np.ndarray) -> float:
-    with th.no_grad():
-        predicted, _ = model.predict(obs, deterministic=True)
+    predicted, _ = model.predict(obs, deterministic=True)
     return float((predicted == actions).mean())
 
 

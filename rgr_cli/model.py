@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .config import Scenario, TrainArgs
+from .config import Scenario, TrainArgs, stages_of
 from .errors import CLIError
 
 EPISODE_WINDOW = 100
@@ -66,8 +66,6 @@ def resolve_device(device: str) -> str:
 def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str):
     """A fresh RGRPPO for ``env`` with the run's PPO and architecture options."""
     from sb3_rgr import RGRPPO
-
-    from .config import stages_of
 
     return RGRPPO(
         POLICIES[args.method], env, learning_rate=args.learning_rate, n_steps=args.n_steps,

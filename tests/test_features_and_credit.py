@@ -106,6 +106,7 @@ def test_prediction_targets_keep_opponent_identity(name):
     """Slot j of a target is opponent j's next position in the agent's frame at t, however near it is."""
     venv = envs.make_vec_env(name, 4, 3, 3, seed=7, monitor=False)
     obs = venv.reset()
+    checked = 0
     for _ in range(12):
         before = venv.task.agent_pos.copy()
         alive_before = venv.task.alive.copy()
@@ -117,7 +118,9 @@ def test_prediction_targets_keep_opponent_identity(name):
             valid = (alive_before & venv.task.alive)[:, None].repeat(3, axis=1)
             np.testing.assert_allclose(targets.reshape(4, 3, 3, 2)[valid], expected[valid], atol=1e-5)
             assert (mask.reshape(4, 3, 3) == valid).all()
+            checked += 1
         obs = new_obs
+    assert checked > 0
 
 
 def _pp(**options) -> PredatorPreyTask:
