@@ -1,16 +1,5 @@
-"""A one-line description of the machine a benchmark ran on."""
+"""A one-line description of the machine a benchmark ran on (kept in ``rgr_cli.machine``, which sweeps use too)."""
 
-from __future__ import annotations
+from rgr_cli.machine import describe
 
-import os
-import platform
-
-
-def describe() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} logical cores, Python {platform.python_version()}, {platform.system()}"
+__all__ = ["describe"]

@@ -110,6 +110,8 @@ class TrainArgs:
     """W&B project."""
     wandb_entity: str | None = None
     """W&B entity (team or user)."""
+    wandb_group: str | None = None
+    """W&B group (default: the run name; sweep.py puts all trials of a sweep in one group)."""
     resume: bool = False
     """Continue the run in --run-dir (or the newest matching run under runs/) from its newest good checkpoint."""
 
@@ -336,7 +338,9 @@ class EvalArgs:
     """Where results.md/.csv/.json (generalization.* with --generalize) and figures go (default: RUN/eval of the
     first run, runs/eval without one)."""
     render: str | None = None
-    """Write one episode of the first policy (or the greedy team) as a GIF to this path."""
+    """Write one test episode as a GIF to this path: every given policy and the greedy team (not with
+    --no-references) play the same seeded episode (--seed, first scenario), side by side in that order, each panel
+    with its own caption; a panel whose episode ends early holds its last frame. Without a policy: the greedy team."""
     plot: bool = False
     """Draw the training curves of the given runs (success rate and return against env steps) to a PNG."""
     torch_threads: int = 1

@@ -111,6 +111,48 @@ def plot_generalization(summaries: Sequence[Summary], path: str | os.PathLike) -
     return _save(fig, path)
 
 
+def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], n_grid: int = 100):
+    """``(steps, mean, low, high)`` of several seeds' curves on a common grid, where every seed has data; the band
+    is the range over the seeds."""
+    start = max(float(steps[0]) for steps, _ in curves)
+    stop = min(float(steps[-1]) for steps, _ in curves)
+    grid = np.linspace(start, stop, n_grid) if stop > start else np.array([stop])
+    values = np.stack([np.interp(grid, steps, vals) for steps, vals in curves])
+    return grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+
+
+def plot_seed_bands(groups: dict[str, dict[str, Sequence[Path]]], path: str | os.PathLike,
+                    key: str = "rollout/success_rate") -> Path:
+    """Training success rate against env steps: one panel per ``groups`` key, one line per method (the mean over
+    its seeds' run folders) with the range over seeds as a band, to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4), squeeze=False)
+    drawn = 0
+    for ax, (title, methods) in zip(axes[0], groups.items(), strict=True):
+        for label, run_dirs in methods.items():
+            curves = [c[key] for c in (run_curves(Path(d)) for d in run_dirs) if key in c and len(c[key][0])]
+            if not curves:
+                continue
+            steps, mean, low, high = mean_band(curves)
+            line, = ax.plot(steps / 1e6, 100 * mean, label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})")
+            ax.fill_between(steps / 1e6, 100 * low, 100 * high, color=line.get_color(), alpha=0.2, lw=0)
+            drawn += 1
+        ax.set_title(title)
+        ax.set_xlabel("environment steps (M)")
+        ax.set_ylabel("training SR % (last 100 episodes)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if not drawn:
+        plt.close(fig)
+        raise ValueError("no training curves in the run folders")
+    return _save(fig, path)
+
+
 def _save(fig, path: str | os.PathLike) -> Path:
     """Write ``fig`` to a PNG at ``path`` (parents created) and close it."""
     import matplotlib.pyplot as plt

@@ -64,10 +64,11 @@ class Tracker:
     :param project: W&B project
     :param entity: W&B entity
     :param resume: a resumed training run: continue the same W&B run when online
+    :param group: W&B group (default: the run name, so a resumed offline run stays beside its first part)
     """
 
     def __init__(self, run_dir: Path, name: str, config: dict[str, Any], tags: list[str], project: str,
-                 entity: str | None, resume: bool):
+                 entity: str | None, resume: bool, group: str | None = None):
         import wandb
 
         self.wandb = wandb
@@ -81,15 +82,19 @@ class Tracker:
             # W&B cannot resume an offline run: the resumed part becomes its own run in the same group.
             self.why += "; offline runs cannot be resumed, the resumed part is a new run in the same group"
         self.run = wandb.init(
-            project=project, entity=entity, name=name, group=name, config=config, tags=tags,
+            project=project, entity=entity, name=name, group=group or name, config=config, tags=tags,
             dir=str(run_dir), mode=self.mode, sync_tensorboard=True, save_code=False, **kwargs,
         )
         if self.run is not None and self.run.id and not run_id:
             id_path.write_text(self.run.id)
 
-    def log_gif(self, path: Path, env_steps: int) -> None:
-        """Upload a rendered episode (a GIF file) with the environment step it was drawn at."""
-        self.run.log({"media/episode": self.wandb.Video(str(path), format="gif"), "media/env_steps": env_steps})
+    def log_gif(self, path: Path, env_steps: int, caption: str | None = None) -> None:
+        """Log a rendered episode (a GIF file) as ``media/episode`` with the environment step it was drawn at.
+
+        Offline, W&B copies the file into the run folder and ``wandb sync`` uploads it with the rest.
+        """
+        video = self.wandb.Video(str(path), caption=caption, format="gif")
+        self.run.log({"media/episode": video, "media/env_steps": env_steps})
 
     def finish(self, exit_code: int = 0) -> None:
         """Close the run and stop W&B's service process so nothing outlives the trainer."""

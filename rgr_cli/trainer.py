@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from . import runs
 from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
-from .config import Scenario, TrainArgs, reward_of, stages_of
+from .config import METHOD_LABELS, Scenario, TrainArgs, reward_of, stages_of
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
 from .model import build_model, make_env, resize_rollout, resolve_device
@@ -83,11 +83,17 @@ class Trainer:
     :param run_dir: the run folder (created)
     :param name: the run name
     :param resume_from: ``(checkpoint path, trainer state)`` of a resumed run
+    :param on_update: called after every PPO update with ``{"env_steps", "updates", "stage", "success" (rolling
+        success fraction, ``None`` before the first finished episode), "return" (mean episode return of the last
+        100 episodes, or ``None``), "checkpoint" (path written by this update, or ``None``), "done" (last update of
+        the run)}``; ``sweep.py`` reports these to Ray Tune
     """
 
     def __init__(self, args: TrainArgs, run_dir: Path, name: str,
-                 resume_from: tuple[Path, dict[str, Any]] | None = None):
+                 resume_from: tuple[Path, dict[str, Any]] | None = None,
+                 on_update: Callable[[dict[str, Any]], None] | None = None):
         self.args, self.run_dir, self.name = args, run_dir, name
+        self.on_update = on_update
         self.stages = stages_of(args)
         self.budgets = stage_budgets(args)
         self.device = resolve_device(args.device)
@@ -119,7 +125,8 @@ class Trainer:
         scenario_tags = [str(s) for s in self.stages]
         tags = [self.args.task, self.args.method, *scenario_tags, f"seed{self.args.seed}"]
         self.tracker = Tracker(self.run_dir, self.name, dataclasses.asdict(self.args), tags,
-                               self.args.wandb_project, self.args.wandb_entity, resume=self.resume_from is not None)
+                               self.args.wandb_project, self.args.wandb_entity, resume=self.resume_from is not None,
+                               group=self.args.wandb_group)
         self._say(f"W&B: {self.tracker.mode} ({self.tracker.why})")
 
     def run(self) -> Path:
@@ -223,10 +230,13 @@ class Trainer:
                     "stage": s + 1, "scenario": str(scenario), "updates": self.state.stage_updates,
                     "env_steps": self.state.steps - start, "success_rate": success,
                 })
+            checkpoint = None
             if finished or self.state.updates % args.checkpoint_every == 0:
-                self._checkpoint(model, scenario)
+                checkpoint = self._checkpoint(model, scenario)
             if self.tracker is not None and args.gif_every and self.state.updates % args.gif_every == 0:
                 self._log_gif(model, scenario)
+            if self.on_update is not None:
+                self.on_update(self._progress_report(model, s, success, checkpoint, finished))
             if finished:
                 break
         stage_file = self._stage_path(s)
@@ -239,16 +249,26 @@ class Trainer:
         buffer = model.ep_success_buffer
         return float(np.mean(buffer)) if buffer else None
 
-    def _checkpoint(self, model, scenario: Scenario) -> None:
+    def _checkpoint(self, model, scenario: Scenario) -> Path:
         path = self.checkpoints.save(model, self._trainer_state(scenario))
         self.progress.report(f" | saved {path.name}")
+        return path
+
+    def _progress_report(self, model, stage: int, success: float | None, checkpoint: Path | None,
+                         stage_finished: bool) -> dict[str, Any]:
+        returns = [info["r"] for info in model.ep_info_buffer]
+        return {
+            "env_steps": self.state.steps, "updates": self.state.updates, "stage": stage + 1, "success": success,
+            "return": float(np.mean(returns)) if returns else None, "checkpoint": checkpoint,
+            "done": stage_finished and stage == len(self.stages) - 1,
+        }
 
     def _log_gif(self, model, scenario: Scenario) -> None:
         args = self.args
         path = self.run_dir / runs.MEDIA / f"update{self.state.updates:07d}_{scenario}.gif"
+        note = f"update {self.state.updates} · {self.state.steps:,} env steps"
         record_episode_gif(
-            lambda mode: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles,
-                                  render_mode=mode),
-            model_policy(model), scenario.n_agents, path,
+            lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles),
+            [(METHOD_LABELS[args.method], model_policy(model))], path, note=note,
         )
-        self.tracker.log_gif(path, self.state.steps)
+        self.tracker.log_gif(path, self.state.steps, caption=f"{METHOD_LABELS[args.method]} {scenario}, {note}")

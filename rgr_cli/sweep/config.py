@@ -1,0 +1,266 @@
+"""The arguments of ``sweep.py``, the grid of trials they describe and the hyperparameter search space.
+
+Every trial is a ``train.py`` command line; the grid is validated by parsing each of them with train.py's own
+parser before Ray starts, so a bad option of any trial is one line of error and no trial runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..config import DEFAULT_SIZES, METHOD_NAMES, TASK_NAMES, Method, Scenario, Task, parse_scenarios
+from ..errors import CLIError
+
+SWEEP_FILE = "sweep.json"
+TUNE_DIR = "tune"
+# train.py options a trial's grid point sets; the same option among the fixed overrides would contradict it.
+GRID_OPTIONS = ("--method", "--seed", "--run-dir", "--agents", "--opponents", "--task", "--curriculum", "--resume")
+# Ranges of --search (RL Zoo's PPO ranges narrowed to what trains in minutes here).
+SEARCH_SPACE = {
+    "learning_rate": ("loguniform", 1e-4, 3e-3),
+    "ent_coef": ("loguniform", 1e-4, 5e-2),
+    "n_epochs": ("randint", 2, 10),
+    "n_minibatches": ("choice", 4, 8, 16, 32),
+    "hidden_dim": ("choice", 32, 64, 128),
+}
+
+
+@dataclass
+class SweepArgs:
+    """Run train.py over a grid of methods x seeds x scenarios (or a hyperparameter search) as Ray Tune trials.
+
+    Options after `--` go to every trial's train.py unchanged (e.g. `-- --total-timesteps 400000`). By default Ray
+    starts on this machine with one trial per core; --address joins a running cluster. Every trial writes an ordinary
+    train.py run folder under ROOT/NAME/, and the sweep ends with ROOT/NAME/results.{md,csv,json} and sr_curves.png.
+    """
+
+    methods: list[Method] = field(default_factory=lambda: ["cpf-rgr"])
+    """Methods of the grid."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Seeds of the grid."""
+    scenarios: str = ""
+    """Comma-separated training scenarios of the grid, e.g. 5v2,7v3 (default: the task's, 5v2 or 2v3)."""
+    task: Task = "predator-prey"
+    """Task of every trial."""
+    curriculum: str = ""
+    """Train every trial on this curriculum (e.g. 5v2,7v3) instead of a scenario axis."""
+    name: str | None = None
+    """Sweep name: its folder is ROOT/NAME (default: sweep__{task}__{unix time}; required with --resume)."""
+    root: str = "runs"
+    """Parent folder of the sweep; on a cluster a path every node mounts at the same place (docs/sweeps.md)."""
+    address: str | None = None
+    """None: start Ray on this machine; auto: join the cluster of `ray start` here; HOST:PORT or ray://HOST:PORT."""
+    cpus: int | None = None
+    """CPUs of the Ray started on this machine (default: all cores); ignored with --address."""
+    cpus_per_trial: float = 1.0
+    """CPUs each trial reserves (and its torch threads, rounded down, at least 1)."""
+    gpus_per_trial: float = 0.0
+    """GPUs each trial reserves; a fraction shares one GPU between trials. Above 0, trials train with --device cuda."""
+    resume: bool = False
+    """Continue the sweep NAME after a crash or kill: finished trials are kept, interrupted ones continue from their
+    own newest checkpoint; the grid and the train.py options are the saved ones."""
+    search: bool = False
+    """Hyperparameter search instead of a grid: Optuna proposes --num-samples configurations of learning rate,
+    entropy coefficient, epochs, minibatches and hidden size (one method, scenario and seed), an ASHA scheduler stops
+    the weak ones early on rolling success rate, and the best is printed as a train.py command line."""
+    num_samples: int = 8
+    """Configurations tried by --search."""
+    grace_steps: int | None = None
+    """--search: env steps every trial gets before ASHA may stop it (default: a quarter of the budget)."""
+    report_every: float = 30.0
+    """Seconds between two tables of the live view (one line per trial)."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One trial of the grid: its train.py options (without the run folder and search hyperparameters) and its run
+    folder (with --search: the folder holding one folder per trial)."""
+
+    key: str
+    method: str
+    seed: int
+    scenario: str
+    run_dir: str
+    argv: tuple[str, ...]
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise CLIError(message)
+
+
+def sweep_name(args: SweepArgs) -> str:
+    return args.name or f"sweep__{args.task}__{int(time.time())}"
+
+
+def sweep_dir(args: SweepArgs) -> Path:
+    return (Path(args.root) / sweep_name(args)).resolve()
+
+
+def _flag_of(option: str) -> str:
+    return option.split("=", 1)[0].replace("_", "-")
+
+
+def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
+    """Raise :class:`CLIError` naming the first bad option (the train.py options are checked by :func:`grid`)."""
+    _require(args.task in TASK_NAMES, f"unknown task {args.task!r}; choose one of {TASK_NAMES}")
+    for method in args.methods:
+        _require(method in METHOD_NAMES, f"unknown method {method!r}; choose one of {METHOD_NAMES}")
+    _require(bool(args.methods), "--methods is empty: the grid has no trial")
+    _require(bool(args.seeds), "--seeds is empty: the grid has no trial")
+    _require(all(s >= 0 for s in args.seeds), f"--seeds must be >= 0, got {args.seeds}")
+    _require(len(set(args.seeds)) == len(args.seeds), f"--seeds has repeats: {args.seeds}")
+    _require(len(set(args.methods)) == len(args.methods), f"--methods has repeats: {args.methods}")
+    scenarios = parse_scenarios(args.scenarios)
+    _require(len(set(scenarios)) == len(scenarios), f"--scenarios has repeats: {args.scenarios}")
+    _require(not (scenarios and args.curriculum), "give --scenarios or --curriculum, not both")
+    parse_scenarios(args.curriculum)
+    _require(args.cpus is None or args.cpus >= 1, f"--cpus must be >= 1, got {args.cpus}")
+    _require(math.isfinite(args.cpus_per_trial) and args.cpus_per_trial > 0,
+             f"--cpus-per-trial must be > 0, got {args.cpus_per_trial}")
+    _require(math.isfinite(args.gpus_per_trial) and args.gpus_per_trial >= 0,
+             f"--gpus-per-trial must be >= 0, got {args.gpus_per_trial}")
+    _require(args.num_samples >= 1, f"--num-samples must be >= 1, got {args.num_samples}")
+    _require(args.grace_steps is None or args.grace_steps >= 1, f"--grace-steps must be >= 1, got {args.grace_steps}")
+    _require(args.report_every > 0, f"--report-every must be > 0, got {args.report_every}")
+    _require(not args.resume or args.name is not None, "--resume needs the --name of the sweep to continue")
+    if args.search:
+        _require(len(args.methods) == 1 and len(args.seeds) == 1 and len(scenarios) <= 1,
+                 "--search tunes one method on one scenario and seed; give one of each")
+    for option in train_argv:
+        flag = _flag_of(option)
+        _require(flag not in GRID_OPTIONS,
+                 f"{flag} is set by the sweep for every trial; use sweep.py's own options, not a train.py override")
+        if args.search:
+            searched = {f"--{name.replace('_', '-')}" for name in SEARCH_SPACE}
+            _require(flag not in searched, f"{flag} is searched by --search; drop it from the train.py options")
+
+
+def _scenario_labels(args: SweepArgs) -> list[str]:
+    if args.curriculum:
+        return ["-".join(str(s) for s in parse_scenarios(args.curriculum))]
+    scenarios = parse_scenarios(args.scenarios) or [Scenario(*DEFAULT_SIZES[args.task])]
+    return [str(s) for s in scenarios]
+
+
+def _trial_defaults(args: SweepArgs, train_argv: list[str]) -> list[str]:
+    """Options the sweep adds unless the train.py options set them: threads from the reserved CPUs, the device
+    from the reserved GPUs, no progress bar (trials log to files)."""
+    given = {_flag_of(o) for o in train_argv}
+    extra = []
+    if "--torch-threads" not in given:
+        extra += ["--torch-threads", str(max(1, int(args.cpus_per_trial)))]
+    if "--device" not in given:
+        extra += ["--device", "cuda" if args.gpus_per_trial > 0 else "cpu"]
+    if "--progress" not in given and "--no-progress" not in given:
+        extra.append("--no-progress")
+    return extra
+
+
+def grid(args: SweepArgs, train_argv: list[str], root: Path) -> list[Point]:
+    """The trials of the sweep, each validated with train.py's parser (first bad one: :class:`CLIError`)."""
+    from ..parsing import parse_train
+
+    points = []
+    for label in _scenario_labels(args):
+        for method in args.methods:
+            for seed in args.seeds:
+                key = f"{args.task}__{method}__{label}__{seed}"
+                run_dir = root / key
+                if args.curriculum:
+                    size = ["--curriculum", args.curriculum]
+                else:
+                    scenario = Scenario.parse(label)
+                    size = ["--agents", str(scenario.n_agents), "--opponents", str(scenario.n_opponents)]
+                argv = (*train_argv, *_trial_defaults(args, train_argv), "--task", args.task, "--method", method,
+                        "--seed", str(seed), *size, "--wandb-group", sweep_name(args))
+                try:
+                    parse_train([*argv, "--run-dir", str(run_dir)])
+                except CLIError as exc:
+                    raise CLIError(f"trial {key}: {exc}") from None
+                points.append(Point(key, method, seed, label, str(run_dir), argv))
+    return points
+
+
+def search_flags(hyperparameters: dict[str, float | int]) -> list[str]:
+    """train.py options of one sampled configuration."""
+    flags = []
+    for name, value in sorted(hyperparameters.items()):
+        flags += [f"--{name.replace('_', '-')}", f"{value:.6g}" if isinstance(value, float) else str(value)]
+    return flags
+
+
+def save_sweep(root: Path, args: SweepArgs, train_argv: list[str]) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    payload = {"args": dataclasses.asdict(args), "train_argv": list(train_argv)}
+    tmp = root / f".{SWEEP_FILE}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(payload, indent=2))
+    os.replace(tmp, root / SWEEP_FILE)
+
+
+def load_sweep(root: Path) -> tuple[SweepArgs, list[str]]:
+    """The arguments and train.py options a sweep was started with."""
+    path = root / SWEEP_FILE
+    try:
+        payload = json.loads(path.read_text())
+        known = {f.name for f in dataclasses.fields(SweepArgs)}
+        args = SweepArgs(**{k: v for k, v in payload["args"].items() if k in known})
+        return args, list(payload["train_argv"])
+    except FileNotFoundError:
+        raise CLIError(f"{root} is not a sweep folder (no {SWEEP_FILE}); check --name and --root") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CLIError(f"{path} is unreadable: {exc}") from None
+
+
+# Options that define what a sweep runs; --resume keeps the saved ones.
+STRUCTURAL = ("methods", "seeds", "scenarios", "task", "curriculum", "cpus_per_trial", "gpus_per_trial", "search",
+              "num_samples", "grace_steps")
+
+
+def _prescan(argv: list[str]) -> argparse.Namespace:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--name", default=None)
+    pre.add_argument("--root", default="runs")
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--no-resume", dest="resume", action="store_false")
+    known, _ = pre.parse_known_args(argv)
+    return known
+
+
+def parse_sweep(argv: list[str]) -> tuple[SweepArgs, list[str]]:
+    """``(sweep arguments, train.py options)`` of ``sweep.py``'s command line (train.py's come after ``--``).
+
+    With ``--resume`` the saved sweep gives the defaults, and what defines the grid cannot change.
+    """
+    import tyro
+
+    from ..errors import parse_cli
+
+    cut = argv.index("--") if "--" in argv else len(argv)
+    own, train_argv = list(argv[:cut]), list(argv[cut + 1:])
+    pre = _prescan(own)
+    saved = None
+    defaults = SweepArgs()
+    if pre.resume and pre.name and "-h" not in own and "--help" not in own:
+        saved, saved_train = load_sweep((Path(pre.root) / pre.name).resolve())
+        defaults = dataclasses.replace(saved, resume=True, name=pre.name, root=pre.root)
+    args = parse_cli(lambda a: tyro.cli(SweepArgs, args=a, default=defaults, prog="sweep.py"), own)
+    if saved is not None:
+        changed = [f for f in STRUCTURAL if getattr(args, f) != getattr(saved, f)]
+        _require(not changed, f"--{changed[0].replace('_', '-')} cannot change on --resume" if changed else "")
+        _require(not train_argv or train_argv == saved_train,
+                 "the train.py options cannot change on --resume (the sweep has "
+                 f"{' '.join(saved_train) or 'none'})")
+        train_argv = saved_train
+    validate_sweep(args, train_argv)
+    return args, train_argv

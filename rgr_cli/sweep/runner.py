@@ -1,0 +1,229 @@
+"""Ray and Tune for ``sweep.py``: connect (or start) Ray, run the trials with a live view, restore a killed sweep,
+search hyperparameters with Optuna and ASHA, and write the aggregate."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ..errors import CLIError
+from .config import SEARCH_SPACE, TUNE_DIR, Point, SweepArgs, grid, save_sweep, search_flags, sweep_dir, sweep_name
+from .trial import run_trial
+
+INSTALL_HINT = 'Ray Tune is not installed; install it with: pip install -e ".[sweep]"'
+
+
+def require_ray() -> None:
+    try:
+        import optuna  # noqa: F401
+        import ray  # noqa: F401
+        from ray import tune  # noqa: F401
+    except ImportError:
+        raise CLIError(INSTALL_HINT) from None
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    bare = address.removeprefix("ray://")
+    host, _, port = bare.rpartition(":")
+    if not host or not port.isdigit():
+        return None
+    return host, int(port)
+
+
+def connect(args: SweepArgs) -> None:
+    """Start Ray on this machine, or join the cluster at ``--address`` (one error line when it is not there)."""
+    import ray
+
+    # The live view is the sweep's console; Ray's own start-up banners and Tune's tables would bury it.
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    quiet = dict(log_to_driver=False, logging_level=logging.ERROR, configure_logging=True)
+    if args.address is None:
+        ray.init(address="local", num_cpus=args.cpus or os.cpu_count(), include_dashboard=False, **quiet)
+        return
+    if args.address != "auto":
+        target = _host_port(args.address)
+        if target is None:
+            raise CLIError(f"--address {args.address!r} is not auto, HOST:PORT or ray://HOST:PORT")
+        try:
+            socket.create_connection(target, timeout=5).close()
+        except OSError as exc:
+            raise CLIError(f"cannot reach the Ray cluster at {args.address}: {exc}") from None
+    try:
+        ray.init(address=args.address, **quiet)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise CLIError(f"cannot join the Ray cluster at {args.address}: {str(exc).splitlines()[0]}") from None
+
+
+def _check_resources(args: SweepArgs) -> None:
+    import ray
+
+    total = ray.cluster_resources()
+    for name, need in (("CPU", args.cpus_per_trial), ("GPU", args.gpus_per_trial)):
+        if need and total.get(name, 0) < need:
+            raise CLIError(f"each trial asks for {need:g} {name}, the Ray cluster has {total.get(name, 0):g}")
+
+
+def _fmt_steps(n: Any) -> str:
+    return "-" if n is None else f"{int(n):,}"
+
+
+def _live_view_class():
+    from ray import tune
+
+    class LiveView(tune.Callback):
+        """One line per trial (method, seed, scenario, env steps, rolling SR), printed every ``every_s`` seconds
+        and when a trial ends."""
+
+        def __init__(self, labels: dict[str, str], budget: int | None, every_s: float):
+            self.labels, self.budget, self.every_s = labels, budget, every_s
+            self.latest: dict[str, dict[str, Any]] = {}
+            self.status: dict[str, str] = {}
+            self.last_print = 0.0
+
+        def _label(self, trial) -> str:
+            key = trial.config["point"]["key"]
+            name = self.labels.get(key, key)
+            return f"{name} {trial.trial_id}" if "hyperparameters" in trial.config else name
+
+        def _print(self, trials) -> None:
+            self.last_print = time.monotonic()
+            lines = [time.strftime("%H:%M:%S") + f" sweep: {len(trials)} trials"]
+            for trial in trials:
+                result = self.latest.get(trial.trial_id, {})
+                steps = _fmt_steps(result.get("env_steps"))
+                budget = f"/{self.budget:,}" if self.budget else ""
+                sr = result.get("test_sr")
+                sr_text = f"test SR {sr:5.1f} %" if sr is not None else (
+                    f"SR {100 * result['success']:5.1f} %" if "success" in result else "SR     -  ")
+                lines.append(f"  {self._label(trial):<42} {steps:>11}{budget} env steps  {sr_text}  "
+                             f"{self.status.get(trial.trial_id, trial.status.lower())}")
+            print("\n".join(lines), flush=True)
+
+        def on_trial_result(self, iteration, trials, trial, result, **info):
+            self.latest[trial.trial_id] = result
+            if time.monotonic() - self.last_print >= self.every_s:
+                self._print(trials)
+
+        def on_trial_complete(self, iteration, trials, trial, **info):
+            self.status[trial.trial_id] = "done"
+            self._print(trials)
+
+        def on_trial_error(self, iteration, trials, trial, **info):
+            self.status[trial.trial_id] = "failed"
+            self._print(trials)
+
+    return LiveView
+
+
+def _budget(points: list[Point]) -> int | None:
+    from ..parsing import parse_train
+    from ..trainer import stage_budgets
+
+    args = parse_train([*points[0].argv, "--run-dir", points[0].run_dir]).args
+    return sum(stage_budgets(args))
+
+
+def _search_space():
+    from ray import tune
+
+    make = {"loguniform": tune.loguniform, "randint": lambda lo, hi: tune.randint(lo, hi + 1),
+            "choice": lambda *values: tune.choice(list(values))}
+    return {name: make[kind](*values) for name, (kind, *values) in SEARCH_SPACE.items()}
+
+
+def _tuner(args: SweepArgs, points: list[Point], root: Path):
+    from ray import tune
+
+    resources = {"cpu": args.cpus_per_trial, "gpu": args.gpus_per_trial}
+    trainable = tune.with_resources(run_trial, resources)
+    tune_dir = root / TUNE_DIR
+    if args.resume and tune.Tuner.can_restore(str(tune_dir)):
+        print(f"restoring the sweep from {tune_dir}", flush=True)
+        return tune.Tuner.restore(str(tune_dir), trainable, resume_unfinished=True, resume_errored=True)
+    labels = {p.key: f"{p.method} {p.scenario} seed {p.seed}" for p in points}
+    budget = _budget(points)
+    run_config = tune.RunConfig(
+        name=TUNE_DIR, storage_path=str(root), verbose=0,
+        callbacks=[_live_view_class()(labels, budget, args.report_every)],
+        failure_config=tune.FailureConfig(max_failures=0),
+    )
+    if not args.search:
+        return tune.Tuner(
+            trainable, param_space={"point": tune.grid_search([p.as_dict() for p in points])},
+            tune_config=tune.TuneConfig(trial_dirname_creator=lambda t: t.config["point"]["key"],
+                                        trial_name_creator=lambda t: t.config["point"]["key"]),
+            run_config=run_config,
+        )
+    from ray.tune.schedulers import ASHAScheduler
+    from ray.tune.search.optuna import OptunaSearch
+
+    assert budget is not None
+    grace = args.grace_steps or max(1, budget // 4)
+    scheduler = ASHAScheduler(time_attr="env_steps", max_t=budget, grace_period=min(grace, budget), reduction_factor=2)
+    search = OptunaSearch(seed=points[0].seed)
+    return tune.Tuner(
+        trainable, param_space={"point": points[0].as_dict(), "hyperparameters": _search_space()},
+        tune_config=tune.TuneConfig(metric="success", mode="max", search_alg=search, scheduler=scheduler,
+                                    num_samples=args.num_samples),
+        run_config=run_config,
+    )
+
+
+def best_command(results) -> tuple[str, dict[str, Any]] | None:
+    """The train.py command line of the search trial with the best test SR (finished trials only)."""
+    best = None
+    for result in results:
+        metrics = result.metrics or {}
+        if metrics.get("done") and metrics.get("test_sr") is not None:
+            if best is None or metrics["test_sr"] > best[1]["test_sr"]:
+                best = (result.config, metrics)
+    if best is None:
+        return None
+    config, metrics = best
+    argv = [a for a in config["point"]["argv"] if a != "--no-progress"]
+    line = " ".join(["python train.py", *argv, *search_flags(config["hyperparameters"])])
+    return line, metrics
+
+
+def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
+    """Run (or resume) the sweep; write its aggregate; return the exit status (1 when a trial failed)."""
+    require_ray()
+    root = sweep_dir(args)
+    points = grid(args, train_argv, root)
+    if not args.resume:
+        if (root / TUNE_DIR).exists():
+            raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
+        save_sweep(root, args, train_argv)
+    connect(args)
+    import ray
+
+    start = time.monotonic()
+    try:
+        _check_resources(args)
+        kind = f"search of {args.num_samples} configurations" if args.search else f"{len(points)} trials"
+        print(f"sweep {sweep_name(args)}: {kind} on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs, "
+              f"{args.cpus_per_trial:g} per trial) -> {root}", flush=True)
+        results = _tuner(args, points, root).fit()
+    finally:
+        ray.shutdown()
+    wall = time.monotonic() - start
+    failed = [r for r in results if r.error is not None]
+    for r in failed:
+        key = r.config["point"]["key"] if r.config else "?"
+        print(f"trial {key} failed: {str(r.error).splitlines()[-1][:300]} (log: {r.path})", file=sys.stderr)
+    if args.search:
+        best = best_command(results)
+        if best is not None:
+            print(f"best configuration (test SR {best[1]['test_sr']:.1f} %):\n  {best[0]}", flush=True)
+        else:
+            print("no search trial finished its budget", flush=True)
+        return 1 if failed else 0
+    from .report import write_aggregate
+
+    write_aggregate(args, train_argv, points, root, wall)
+    return 1 if failed else 0

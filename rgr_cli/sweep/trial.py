@@ -1,0 +1,107 @@
+"""One Ray Tune trial: one ``train.py`` run in its own folder, its progress reported to Tune after every update.
+
+A trial is idempotent over its run folder: a folder with a finished evaluation is reported and left alone, one
+with a checkpoint is resumed from it (train.py's ``--resume``: the budget still ends exact), an empty one starts.
+So a sweep restarted after any crash, by Tune's restore or from scratch, continues every trial where its own
+files say it stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from pathlib import Path
+from typing import Any
+
+from .. import runs
+from .config import search_flags
+
+LOG_SUFFIX = ".log"
+
+
+def finished_results(run_dir: Path) -> list[dict[str, Any]] | None:
+    """The evaluation rows of a finished run folder (``None`` when it has not finished)."""
+    path = run_dir / runs.EVAL / "results.json"
+    if not (run_dir / runs.MODEL).is_file() or not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        return None
+
+
+def trial_argv(config: dict[str, Any], run_dir: Path) -> list[str]:
+    """The train.py command line of a trial: its grid point's options, its sampled hyperparameters (search only)
+    and its run folder."""
+    return [*config["point"]["argv"], *search_flags(config.get("hyperparameters", {})), "--run-dir", str(run_dir)]
+
+
+def trial_run_dir(config: dict[str, Any]) -> Path:
+    """A grid trial's folder is its point's; a search trial gets a folder of its own (Tune's trial name) inside."""
+    folder = Path(config["point"]["run_dir"])
+    if "hyperparameters" not in config:
+        return folder
+    from ray import tune
+
+    return folder / tune.get_context().get_trial_name()
+
+
+def _report(metrics: dict[str, Any]) -> None:
+    from ray import tune
+
+    tune.report({k: v for k, v in metrics.items() if v is not None})
+
+
+def _progress_metrics(update: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "env_steps": update["env_steps"], "updates": update["updates"], "stage": update["stage"],
+        # Tune's schedulers compare numbers: no finished episode yet counts as no success.
+        "success": update["success"] if update["success"] is not None else 0.0, "return": update["return"],
+        "done": False,
+    }
+
+
+def _final_metrics(rows: list[dict[str, Any]], run_dir: Path) -> dict[str, Any]:
+    trained = rows[0]
+    state = _trainer_state(run_dir)
+    return {"env_steps": state.get("steps"), "updates": state.get("updates"), "success": trained["sr"] / 100,
+            "test_sr": trained["sr"], "test_el": trained["el"], "test_mr": trained["mr"], "done": True}
+
+
+def _trainer_state(run_dir: Path) -> dict[str, Any]:
+    from ..checkpoints import CheckpointError, read_trainer_state
+
+    try:
+        return read_trainer_state(run_dir / runs.MODEL) or {}
+    except CheckpointError:
+        return {}
+
+
+def run_trial(config: dict[str, Any]) -> None:
+    """Ray Tune function trainable: train (or resume, or just report) the run of ``config``.
+
+    :param config: ``{"point": Point.as_dict(), "hyperparameters": {...}}`` (hyperparameters with --search only)
+    """
+    from ..errors import CLIError
+    from ..parsing import parse_train
+    from ..training import run_training
+
+    run_dir = trial_run_dir(config)
+    argv = trial_argv(config, run_dir)
+    rows = finished_results(run_dir)
+    if rows is None:
+        if (run_dir / runs.CONFIG).is_file():
+            argv.append("--resume")
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        with open(run_dir.with_name(run_dir.name + LOG_SUFFIX), "a") as log, \
+                contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            try:
+                status = run_training(parse_train(argv), on_update=lambda u: _report(_progress_metrics(u)))
+            except CLIError as exc:
+                print(f"error: {exc}", flush=True)
+                raise RuntimeError(f"train.py failed for {run_dir}: {exc}") from None
+        if status != 0:
+            raise RuntimeError(f"train.py stopped with status {status} for {run_dir}; see its log")
+        rows = finished_results(run_dir)
+    if rows:
+        _report(_final_metrics(rows, run_dir))

@@ -1,0 +1,92 @@
+"""What ``train.py`` does once its command line is parsed: train (or resume) one run, then evaluate it.
+
+``sweep.py`` runs every trial through :func:`run_training` too, so a trial of a sweep and ``python train.py`` with
+the same options are the same run.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from .config import TrainArgs, stages_of
+from .errors import CLIError
+from .parsing import TrainInvocation
+from .stats import Summary
+
+
+def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any]], None] | None = None) -> int:
+    """Train the run of ``invocation`` to its budget and print its evaluation table; return the exit status.
+
+    :param invocation: the parsed command line (``rgr_cli.parsing.parse_train``)
+    :param on_update: called after every PPO update with the trainer's progress (see ``Trainer``)
+    """
+    args = invocation.args
+    import torch as th
+
+    if args.torch_threads:
+        th.set_num_threads(args.torch_threads)
+
+    from . import runs
+    from .checkpoints import CheckpointError, CheckpointManager
+    from .guards import NonFiniteError
+    from .trainer import Trainer, stage_budgets
+
+    run_dir = invocation.run_dir
+    manager = CheckpointManager(run_dir / runs.CHECKPOINTS, args.keep_checkpoints)
+    resume_from = None
+    if invocation.resume:
+        try:
+            resume_from = manager.latest()
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from None
+        if resume_from is None:
+            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", flush=True)
+    elif manager.list():
+        raise CLIError(f"{run_dir} already holds checkpoints; pass --resume to continue it or pick another --run-dir")
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    runs.save_config(run_dir, args, invocation.name)
+    stages = " -> ".join(str(s) for s in stages_of(args))
+    print(f"run {invocation.name}: {args.method} on {args.task} {stages}, {sum(stage_budgets(args))} env steps, "
+          f"{args.n_envs} games x {args.n_steps} steps per update -> {run_dir}", flush=True)
+    trainer = Trainer(args, run_dir, invocation.name, resume_from, on_update=on_update)
+    try:
+        final = trainer.run()
+    except NonFiniteError as exc:
+        last = manager.list()
+        kept = f"; the last good checkpoint is {last[-1].path}" if last else ""
+        print(f"error: training stopped: {exc}{kept}", file=sys.stderr)
+        return 1
+    except CheckpointError as exc:
+        raise CLIError(str(exc)) from None
+    print(f"final model: {final} ({trainer.state.steps} env steps, {trainer.state.updates} updates, "
+          f"{trainer.state.elapsed_s / 60:.1f} min)", flush=True)
+    evaluate_after_training(args, run_dir)
+    return 0
+
+
+def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
+    """The Table I block of the final scenario: the trained policy beside the greedy and random teams, printed and
+    written to ``RUN/eval/results.{md,csv,json}`` (nothing when ``--eval-episodes 0``)."""
+    if not args.eval_episodes:
+        return []
+    from . import runs
+    from .evaluation import REFERENCES, evaluate
+    from .model import resolve_device
+    from .tables import results_table, write_results
+
+    policy = runs.resolve_policy(str(run_dir))
+    print(f"evaluating {policy.model_path} on {policy.trained_on}: {args.eval_episodes} episodes each ...",
+          flush=True)
+    summaries = evaluate(
+        args.task, [policy.trained_on], [policy], REFERENCES, args.eval_episodes, args.eval_envs,
+        seed=10_000, max_cycles=args.max_cycles, device=resolve_device(args.device),
+    )
+    table = results_table(summaries, title=f"{args.task}, {args.eval_episodes} test episodes (95% CI)")
+    paths = write_results(summaries, run_dir / runs.EVAL, table)
+    print(table)
+    print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
+    return summaries
