@@ -50,7 +50,8 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
 def batch_size(args: TrainArgs, n_agents: int) -> int:
     """Minibatch size in agent rows: the rollout's teams split into ``n_minibatches``, rounded up."""
     teams = args.n_envs * args.n_steps
-    return math.ceil(teams / args.n_minibatches) * n_agents
+    # SB3's PPO refuses a minibatch of one row: one team of one agent.
+    return max(math.ceil(teams / args.n_minibatches) * n_agents, 2)
 
 
 def resolve_device(device: str) -> str:
@@ -92,10 +93,11 @@ def resize_rollout(model, n_steps: int) -> None:
 
 def load_for_eval(path: Path, env, device: str):
     """The policy saved in ``path`` in a model built for ``env``'s team size (size-agnostic load)."""
-    from sb3_rgr import RGRPPO, layout
+    from sb3_rgr import RGRPPO
 
-    n_agents = layout.team_size(env.observation_space)
+    # The rollout buffer is never filled; SB3 only insists on more than one row (one game of one agent is one).
+    n_steps = 1 if env.num_envs > 1 else 2
     try:
-        return RGRPPO.load_for_env(path, env, n_steps=1, batch_size=n_agents, device=device)
+        return RGRPPO.load_for_env(path, env, n_steps=n_steps, batch_size=n_steps * env.num_envs, device=device)
     except (ValueError, KeyError, RuntimeError) as exc:
         raise CLIError(f"cannot load {path}: {exc}") from None

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.utils import is_vectorized_observation, obs_as_tensor
 from torch import nn
 
 from sb3_rgr import layout
@@ -72,6 +74,25 @@ class TeamPolicy(ActorCriticPolicy):
             latent_pi = self.mlp_extractor.forward_actor(features)
             latent_vf = self.mlp_extractor.forward_critic(self.vf_features_extractor(obs))
         return latent_pi, latent_vf, predictions
+
+    def obs_to_tensor(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[PyTorchObs, bool]:
+        """SB3's ``obs_to_tensor`` (what ``predict`` calls) for the layout's Dict observations, which also works
+        for a one-agent team.
+
+        SB3 adds the batch axis of every key with ``reshape((-1, *shape))``; numpy cannot infer ``-1`` for the
+        ``allies`` table of shape ``(N - 1, F_e) = (0, F_e)``, which has no elements whatever the batch size.
+        The number of rows comes from the ``self`` key instead, which always has some.
+
+        :param observation: one agent's observation or a batch of rows (a VecEnv step)
+        :return: the observation as tensors on the policy's device, and whether it was a batch
+        """
+        if not isinstance(observation, dict):
+            return super().obs_to_tensor(observation)
+        arrays = {key: np.array(value) for key, value in observation.items()}
+        vectorized = any([is_vectorized_observation(arrays[key], self.observation_space[key]) for key in arrays])
+        n_rows = len(arrays[layout.SELF]) if vectorized else 1
+        batch = {key: value.reshape((n_rows, *self.observation_space[key].shape)) for key, value in arrays.items()}
+        return obs_as_tensor(batch, self.device), vectorized
 
     def _preprocess(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
         # Box-only Dict spaces: SB3's preprocessing is a float cast of every key.

@@ -147,7 +147,8 @@ class RGRPPO(PPO):
             return 64
         n_agents = layout.team_size(env.observation_space)
         teams = env.num_envs * n_steps // n_agents
-        return max(teams // DEFAULT_MINIBATCHES, 1) * n_agents
+        # SB3's PPO refuses a minibatch of one row: one team of one agent.
+        return max(max(teams // DEFAULT_MINIBATCHES, 1) * n_agents, 2)
 
     def _setup_model(self) -> None:
         self.n_agents, self.n_opponents = layout.check_space(self.observation_space)
