@@ -76,17 +76,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
 
     if args.render:
-        def env_for_gif(mode):
-            return make_env(task, scenarios[0], 1, args.seed, max_cycles, render_mode=mode)
+        def env_for_gif():
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles)
 
-        if policies:
-            probe = env_for_gif(None)
-            act = model_policy(load_for_eval(policies[0].model_path, probe, device), args.deterministic)
-            who = policies[0].label
-        else:
-            act, who = greedy_policy(task), METHOD_LABELS["greedy"]
-        gif = record_episode_gif(env_for_gif, act, scenarios[0].n_agents, args.render)
-        print(f"GIF of {who} on {scenarios[0]}: {gif}")
+        teams = [(p.label, model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
+                 for p in policies]
+        if args.references or not teams:
+            teams.append((METHOD_LABELS["greedy"], greedy_policy(task)))
+        gif = record_episode_gif(env_for_gif, teams, args.render, note=f"seed {args.seed}")
+        print(f"GIF of {' | '.join(label for label, _ in teams)} on {scenarios[0]} (seed {args.seed}): {gif}")
 
     if args.plot:
         run_dirs = [p.run_dir for p in policies if p.run_dir is not None]

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from envs.render import EpisodeRenderer, Status
 
 Act = Callable[[dict], np.ndarray]
 """A team policy: the VecEnv observation dict (all rows) to one discrete action per row."""
@@ -65,21 +69,47 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
     return Episodes(np.asarray(returns), np.asarray(lengths), np.asarray(successes, dtype=bool))
 
 
-def render_episode(venv, act: Act, n_agents: int, max_steps: int = 10_000) -> list[np.ndarray]:
-    """RGB frames of one episode of game 0 (``venv`` built with ``render_mode="rgb_array"``).
+def render_episode(venv, act: Act, renderer: EpisodeRenderer | None = None,
+                   max_steps: int = 10_000) -> list[np.ndarray]:
+    """Frames of one episode of game 0, from its first state to its last.
 
-    The VecEnv resets a game inside the step that ends it, so the last frame is the step before the end.
+    The game is stepped on the VecEnv's batched task rather than through ``venv.step``: the VecEnv resets a game
+    inside the step that ends it, which would lose the last state (the final capture, or the attacker at the base).
+
+    :param venv: a native-backend VecEnv (``venv.unwrapped.task`` is the batched task); ``reset()`` seeds it
+    :param act: the team policy
+    :param renderer: draws the frames (default: an :class:`~envs.render.EpisodeRenderer` without a label); it is
+        reset first
+    :param max_steps: safety limit, for tasks built without an episode limit
     """
+    from envs.actions import validate_actions
+    from envs.render import EpisodeRenderer
+
+    task = getattr(venv.unwrapped, "task", None)
+    if task is None:
+        raise RuntimeError("rendering needs a native-backend VecEnv (its batched task is venv.unwrapped.task)")
+    renderer = EpisodeRenderer() if renderer is None else renderer
+    renderer.reset()
     obs = venv.reset()
-    frames = [venv.render()]
+    frames = [renderer.frame(task)]
     for _ in range(max_steps):
-        obs, _, dones, _ = venv.step(act(obs))
-        if dones[0]:
+        actions = validate_actions(act(obs), task.n_envs * task.n_agents).reshape(task.n_envs, task.n_agents)
+        out = task.step(actions)
+        obs = task.observe()
+        status = _status(out)
+        frames.append(renderer.frame(task, status=status))
+        if status is not None:
             break
-        frames.append(venv.render())
-    if frames[0] is None:
-        raise RuntimeError("the VecEnv returned no frame; build it with render_mode='rgb_array'")
     return frames
+
+
+def _status(step: dict[str, np.ndarray]) -> Status | None:
+    """How game 0 ended in this step of :meth:`envs.core.BatchedTask.step`, or ``None`` while it goes on."""
+    if step["success"][0]:
+        return "success"
+    if step["failure"][0]:
+        return "failure"
+    return "timeout" if step["truncated"][0] else None
 
 
 def random_policy(n_rows: int, seed: int) -> Act:

@@ -289,9 +289,9 @@ def test_rgb_frames(task):
     env = (predator_prey_v0 if task == "predator-prey" else defender_attacker_v0).parallel_env(render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
+    assert frame.shape == (512, 512, 3) and frame.dtype == np.uint8
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) >= 3
     venv = envs.make_vec_env(task, 2, render_mode="rgb_array")
     venv.reset()
-    assert venv.render().shape == (256, 256, 3)
+    assert venv.render().shape == (512, 512, 3)
     assert predator_prey_v0.parallel_env().render() is None

@@ -173,6 +173,7 @@ def test_track_offline_writes_a_run_and_leaves_no_process(tmp_path):
     (offline,) = (run / "wandb").glob("offline-run-*")
     assert list(offline.glob("run-*.wandb")) and (run / "wandb_id.txt").read_text() in offline.name
     assert list((run / "media").glob("update*.gif"))
+    assert list(offline.glob("files/media/videos/media/episode_*.gif")), "the GIFs go to W&B as media/episode"
     time.sleep(0.5)
     assert _processes_with(marker) == [], "a W&B service process outlived train.py"
 
