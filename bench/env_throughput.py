@@ -29,9 +29,10 @@ N_ENVS = (1, 16, 128)
 def mpe2_simple_tag(n_envs: int):
     """The outside baseline: mpe2 simple_tag (1 good, 3 adversaries), padded and vectorised by SuperSuit."""
     import supersuit as ss
-    from mpe2 import simple_tag_v3
 
-    env = simple_tag_v3.parallel_env(num_good=1, num_adversaries=3, num_obstacles=2, continuous_actions=False)
+    from sb3_rgr.adapters import simple_tag_module
+
+    env = simple_tag_module().parallel_env(num_good=1, num_adversaries=3, num_obstacles=2, continuous_actions=False)
     env = ss.pad_action_space_v0(ss.pad_observations_v0(env))
     venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), n_envs, base_class="stable_baselines3")
     venv.reset()

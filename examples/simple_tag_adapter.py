@@ -1,4 +1,5 @@
-"""Train RGRPPO on mpe2's simple_tag through the flat-observation adapter.
+"""Train RGRPPO on mpe2's simple_tag through the flat-observation adapter (``simple_tag_v4`` on mpe2 1.2,
+``simple_tag_v3`` on mpe2 1.1, whichever is installed: :func:`sb3_rgr.adapters.simple_tag_module`).
 
 The adversaries are the learning team; the good agents flee by a scripted rule inside the adapter
 (or move at random). SuperSuit turns the adapter into an SB3 VecEnv, exactly as for any PettingZoo

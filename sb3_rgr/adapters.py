@@ -9,15 +9,19 @@ wrapped env is driven inside the adapter by a fixed policy. The adapter also sup
 and flags time-limit truncations as ``TimeLimit.truncated`` for SB3. Through SuperSuit it gives a
 VecEnv that :class:`~sb3_rgr.rgr_ppo.RGRPPO` trains on (:func:`supersuit_vec_env`).
 
-:func:`simple_tag_adapter` applies it to ``mpe2.simple_tag_v3``: the adversaries learn, the good agents
-(the opponents) flee by a scripted rule or move at random.
+:func:`simple_tag_adapter` applies it to mpe2's ``simple_tag`` (``simple_tag_v4`` of mpe2 1.2, else
+``simple_tag_v3`` of mpe2 1.1; :func:`simple_tag_module`): the adversaries learn, the good agents (the
+opponents) flee by a scripted rule or move at random.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -31,6 +35,12 @@ from sb3_rgr import layout
 MOVES = np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
 
 OtherPolicy = Callable[[str, np.ndarray, np.random.Generator], Any]
+
+SIMPLE_TAG_MODULES = ("mpe2.simple_tag_v4", "mpe2.simple_tag_v3")
+"""The versions of simple_tag the adapter knows, newest first: mpe2 1.2 ships only v4, mpe2 1.1 only v3. Under
+full observability (the adapter's case) v4's observation is v3's; v4 adds partial-observability arguments
+(``radius``, ``knn_mode``) and ends an episode won on its last cycle as terminated, not truncated."""
+PARTIAL_OBSERVABILITY = ("num_agent_neighbors", "num_landmark_neighbors", "radius")
 
 
 @dataclass(frozen=True)
@@ -211,8 +221,19 @@ class FlatLayoutAdapter(ParallelEnv):
         self.env.close()
 
 
+def simple_tag_module() -> ModuleType:
+    """The installed mpe2's simple_tag module, the newest of :data:`SIMPLE_TAG_MODULES` that it has."""
+    if importlib.util.find_spec("mpe2") is None:
+        raise ImportError("simple_tag_adapter needs mpe2: pip install 'sb3-rgr[mpe]'")
+    for name in SIMPLE_TAG_MODULES:
+        if importlib.util.find_spec(name) is not None:
+            return importlib.import_module(name)
+    raise ImportError(f"the installed mpe2 has none of {', '.join(SIMPLE_TAG_MODULES)}; the adapter covers mpe2 "
+                      "1.1 and 1.2")
+
+
 def simple_tag_layout(num_good: int = 1, num_adversaries: int = 3, num_obstacles: int = 2) -> FlatLayout:
-    """The :class:`FlatLayout` of an adversary's observation in ``mpe2.simple_tag_v3`` (full observability).
+    """The :class:`FlatLayout` of an adversary's observation in mpe2's simple_tag (v3 and v4, full observability).
 
     An adversary sees ``[self_vel, self_pos, landmark_rel_pos * L, other_agent_rel_pos * (A - 1 + G),
     good_agent_vel * G]``, other agents in world order (adversaries, then good agents) without itself.
@@ -255,20 +276,24 @@ def simple_tag_adapter(
     prey: str = "flee",
     **kwargs: Any,
 ) -> FlatLayoutAdapter:
-    """``mpe2.simple_tag_v3`` with the adversaries as the learning team and the good agents scripted.
+    """mpe2's simple_tag (:func:`simple_tag_module`) with the adversaries as the learning team and the good agents
+    scripted.
 
     :param num_good: good agents (the opponents ``M``)
     :param num_adversaries: adversaries (the team ``N``)
     :param num_obstacles: obstacles (dropped from the layout)
     :param max_cycles: episode length
     :param prey: ``"flee"`` (scripted) or ``"random"``
-    :param kwargs: further ``simple_tag_v3.parallel_env`` arguments
+    :param kwargs: further ``parallel_env`` arguments of the installed version; not the partial-observability
+        ones (:data:`PARTIAL_OBSERVABILITY`), which reorder and pad the observation the layout reads
     """
-    from mpe2 import simple_tag_v3
-
     if prey not in ("flee", "random"):
         raise ValueError(f"prey must be 'flee' or 'random', got {prey!r}")
-    env = simple_tag_v3.parallel_env(
+    partial = [k for k in PARTIAL_OBSERVABILITY if kwargs.get(k) is not None]
+    if partial:
+        raise ValueError(f"simple_tag_adapter reads the fully observed simple_tag; {partial} would change the "
+                         "observation layout (declare your own FlatLayout for it)")
+    env = simple_tag_module().parallel_env(
         num_good=num_good,
         num_adversaries=num_adversaries,
         num_obstacles=num_obstacles,

@@ -2,13 +2,25 @@
 
 from __future__ import annotations
 
+import importlib.machinery
+import importlib.util
+import sys
+import types
+
 import numpy as np
 import pytest
 import torch as th
 from pettingzoo.test import parallel_api_test
 
-from sb3_rgr import layout
-from sb3_rgr.adapters import FlatLayout, FlatLayoutAdapter, flee_policy, simple_tag_adapter, supersuit_vec_env
+from sb3_rgr import adapters, layout
+from sb3_rgr.adapters import (
+    FlatLayout,
+    FlatLayoutAdapter,
+    flee_policy,
+    simple_tag_adapter,
+    simple_tag_module,
+    supersuit_vec_env,
+)
 from sb3_rgr.rgr_ppo import RGRPPO
 
 th.set_num_threads(1)
@@ -81,11 +93,11 @@ def test_flat_layout_validation():
         FlatLayout(self_pos=0, self_vel=None, allies_pos=[2], allies_vel=[], opponents_pos=[4], opponents_vel=[None])
     with pytest.raises(ValueError, match="at least one opponent"):
         FlatLayout(self_pos=0, self_vel=None, allies_pos=[], allies_vel=[], opponents_pos=[], opponents_vel=[])
-    from mpe2 import simple_tag_v3
-
     flat = FlatLayout(self_pos=2, self_vel=0, allies_pos=[], allies_vel=[], opponents_pos=[8], opponents_vel=[None])
     with pytest.raises(ValueError, match="2 learners but the layout declares a team of 1"):
-        FlatLayoutAdapter(simple_tag_v3.parallel_env(), ["adversary_0", "adversary_1"], flat)
+        FlatLayoutAdapter(simple_tag_module().parallel_env(), ["adversary_0", "adversary_1"], flat)
+    with pytest.raises(ValueError, match="num_agent_neighbors.*would change the observation layout"):
+        simple_tag_adapter(num_agent_neighbors=1)
 
 
 def test_supersuit_vec_env_trains_with_rgrppo_and_seeds_without_env_seed():
@@ -106,3 +118,35 @@ def test_supersuit_vec_env_trains_with_rgrppo_and_seeds_without_env_seed():
         assert "train/pred_loss" in model.logger.name_to_value and len(model.ep_info_buffer) > 0
         params.append(th.cat([p.detach().flatten() for p in model.policy.parameters()]))
     assert th.equal(params[0], params[1])
+
+
+def _installed(name: str) -> bool:
+    return importlib.util.find_spec(name) is not None
+
+
+def test_the_installed_simple_tag_version_is_picked():
+    # mpe2 1.2 ships simple_tag_v4 only, 1.1 simple_tag_v3 only; the newest one present wins.
+    expected = "mpe2.simple_tag_v4" if _installed("mpe2.simple_tag_v4") else "mpe2.simple_tag_v3"
+    assert simple_tag_module().__name__ == expected
+    adapter = simple_tag_adapter()
+    assert adapter.metadata["name"] == "layout_" + expected.split(".")[1]
+
+
+def test_the_missing_simple_tag_version_is_used_when_it_appears(monkeypatch):
+    """A test double of the version the installed mpe2 lacks, in front of (v4) or behind (v3) the real one."""
+    real = simple_tag_module()
+    missing = "mpe2.simple_tag_v3" if real.__name__.endswith("v4") else "mpe2.simple_tag_v4"
+    calls = []
+    double = types.ModuleType(missing)
+    double.__spec__ = importlib.machinery.ModuleSpec(missing, None)
+    double.parallel_env = lambda **kwargs: calls.append(kwargs) or real.parallel_env(**kwargs)
+    monkeypatch.setitem(sys.modules, missing, double)
+    newest = double if missing.endswith("v4") else real
+    assert simple_tag_module() is newest
+    adapter = simple_tag_adapter(num_adversaries=2, max_cycles=7)
+    assert adapter.possible_agents == ["adversary_0", "adversary_1"]
+    assert calls == ([dict(num_good=1, num_adversaries=2, num_obstacles=2, max_cycles=7, continuous_actions=False)]
+                     if newest is double else [])
+    monkeypatch.setattr(adapters, "SIMPLE_TAG_MODULES", ("mpe2.simple_tag_v9",))
+    with pytest.raises(ImportError, match="none of mpe2.simple_tag_v9; the adapter covers mpe2 1.1 and 1.2"):
+        simple_tag_module()
