@@ -89,6 +89,10 @@ class Point:
     scenario: str
     run_dir: str
     argv: tuple[str, ...]
+    """Every train.py option of the trial but --run-dir (and the hyperparameters a search samples)."""
+    command: tuple[str, ...]
+    """The options of ``argv`` a user would type to train the same run alone (without the sweep's logging,
+    thread and device settings)."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -182,13 +186,13 @@ def grid(args: SweepArgs, train_argv: list[str], root: Path) -> list[Point]:
                 else:
                     scenario = Scenario.parse(label)
                     size = ["--agents", str(scenario.n_agents), "--opponents", str(scenario.n_opponents)]
-                argv = (*train_argv, *_trial_defaults(args, train_argv), "--task", args.task, "--method", method,
-                        "--seed", str(seed), *size, "--wandb-group", sweep_name(args))
+                command = (*train_argv, "--task", args.task, "--method", method, "--seed", str(seed), *size)
+                argv = (*command, *_trial_defaults(args, train_argv), "--wandb-group", sweep_name(args))
                 try:
                     parse_train([*argv, "--run-dir", str(run_dir)])
                 except CLIError as exc:
                     raise CLIError(f"trial {key}: {exc}") from None
-                points.append(Point(key, method, seed, label, str(run_dir), argv))
+                points.append(Point(key, method, seed, label, str(run_dir), argv, command))
     return points
 
 

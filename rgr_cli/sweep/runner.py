@@ -164,12 +164,18 @@ def _tuner(args: SweepArgs, points: list[Point], root: Path):
 
     assert budget is not None
     grace = args.grace_steps or max(1, budget // 4)
-    scheduler = ASHAScheduler(time_attr="env_steps", max_t=budget, grace_period=min(grace, budget), reduction_factor=2)
+    # ASHA stops a trial once it reaches max_t: one step past the budget lets a finished trial report its test SR.
+    scheduler = ASHAScheduler(time_attr="env_steps", max_t=budget + 1, grace_period=min(grace, budget),
+                              reduction_factor=2)
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
     search = OptunaSearch(seed=points[0].seed)
     return tune.Tuner(
         trainable, param_space={"point": points[0].as_dict(), "hyperparameters": _search_space()},
         tune_config=tune.TuneConfig(metric="success", mode="max", search_alg=search, scheduler=scheduler,
-                                    num_samples=args.num_samples),
+                                    num_samples=args.num_samples, trial_name_creator=lambda t: f"trial_{t.trial_id}",
+                                    trial_dirname_creator=lambda t: f"trial_{t.trial_id}"),
         run_config=run_config,
     )
 
@@ -185,8 +191,7 @@ def best_command(results) -> tuple[str, dict[str, Any]] | None:
     if best is None:
         return None
     config, metrics = best
-    argv = [a for a in config["point"]["argv"] if a != "--no-progress"]
-    line = " ".join(["python train.py", *argv, *search_flags(config["hyperparameters"])])
+    line = " ".join(["python train.py", *config["point"]["command"], *search_flags(config["hyperparameters"])])
     return line, metrics
 
 
@@ -195,11 +200,11 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     require_ray()
     root = sweep_dir(args)
     points = grid(args, train_argv, root)
-    if not args.resume:
-        if (root / TUNE_DIR).exists():
-            raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
-        save_sweep(root, args, train_argv)
+    if not args.resume and (root / TUNE_DIR).exists():
+        raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
     connect(args)
+    if not args.resume:
+        save_sweep(root, args, train_argv)
     import ray
 
     start = time.monotonic()
