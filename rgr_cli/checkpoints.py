@@ -15,7 +15,7 @@ import json
 import os
 import re
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +24,9 @@ from .guards import NonFiniteError, non_finite_tensors
 
 TRAINER_MEMBER = "rgr_trainer.json"
 FORMAT_VERSION = 1
-_REQUIRED = ("data", "policy.pth", TRAINER_MEMBER)
+MODEL_MEMBERS = ("data", "policy.pth")
+"""Members of every SB3 model archive of an on-policy algorithm."""
+CHECKPOINT_MEMBERS = (*MODEL_MEMBERS, TRAINER_MEMBER)
 _NAME = re.compile(r"ckpt_s(\d+)_(\d+)\.zip")
 
 
@@ -82,24 +84,37 @@ def model_archive(model, trainer_state: dict[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
-def read_trainer_state(path: str | os.PathLike) -> dict[str, Any]:
-    """Check a checkpoint thoroughly (zip structure, every member's CRC, required members, the trainer
-    state) and return its trainer state; raise :class:`CheckpointError` naming the file otherwise."""
+def check_archive(path: str | os.PathLike, required: Sequence[str] = MODEL_MEMBERS) -> None:
+    """Check a model archive thoroughly (zip structure, every member's CRC, the ``required`` members); raise
+    :class:`CheckpointError` naming the file otherwise.
+
+    The zip check alone is not enough: a file cut in the middle of ``policy.pth`` (itself a zip) still opens,
+    as that inner archive, so only the missing members tell that it was truncated."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such file")
     try:
         with zipfile.ZipFile(path) as archive:
             broken = archive.testzip()
-            if broken is not None:
-                raise CheckpointError(path, f"member {broken!r} is corrupt (CRC mismatch)")
-            missing = [m for m in _REQUIRED if m not in archive.namelist()]
-            if missing:
-                raise CheckpointError(path, f"missing {missing} (truncated, or not written by train.py)")
+            names = archive.namelist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError) as exc:
+        raise CheckpointError(path, f"{type(exc).__name__}: {exc} (truncated or corrupt)") from None
+    if broken is not None:
+        raise CheckpointError(path, f"member {broken!r} is corrupt (CRC mismatch)")
+    missing = [m for m in required if m not in names]
+    if missing:
+        raise CheckpointError(path, f"missing {missing} (truncated, or not a model of this project)")
+
+
+def read_trainer_state(path: str | os.PathLike) -> dict[str, Any]:
+    """Check a checkpoint thoroughly (:func:`check_archive` with the trainer state) and return its trainer
+    state; raise :class:`CheckpointError` naming the file otherwise."""
+    path = Path(path)
+    check_archive(path, CHECKPOINT_MEMBERS)
+    try:
+        with zipfile.ZipFile(path) as archive:
             state = json.loads(archive.read(TRAINER_MEMBER).decode())
-    except CheckpointError:
-        raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
         raise CheckpointError(path, f"{type(exc).__name__}: {exc} (truncated or corrupt)") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT_VERSION:
         raise CheckpointError(path, f"unknown trainer state format {state.get('format')!r}")
@@ -107,9 +122,11 @@ def read_trainer_state(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def read_model_info(path: str | os.PathLike) -> dict[str, Any]:
-    """The SB3 ``data`` of a model archive (policy class, policy_kwargs, hyper-parameters), loaded on CPU."""
+    """The SB3 ``data`` of a model archive (policy class, policy_kwargs, hyper-parameters), loaded on CPU, after
+    :func:`check_archive`."""
     from stable_baselines3.common.save_util import load_from_zip_file
 
+    check_archive(path)
     try:
         data, _, _ = load_from_zip_file(path, device="cpu", load_data=True, print_system_info=False)
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, RuntimeError) as exc:

@@ -13,9 +13,13 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import METHOD_LABELS, Scenario, TrainArgs, stages_of
 from .errors import CLIError
+
+if TYPE_CHECKING:
+    from .checkpoints import CheckpointError
 
 CONFIG = "config.json"
 MODEL = "model.zip"
@@ -78,9 +82,12 @@ class PolicyRef:
 
 
 def _method_of(path: Path, override: str) -> str:
-    from .checkpoints import read_model_info
+    from .checkpoints import CheckpointError, read_model_info
 
-    kwargs = read_model_info(path).get("policy_kwargs", {})
+    try:
+        kwargs = read_model_info(path).get("policy_kwargs", {})
+    except CheckpointError as exc:  # a sound archive whose content SB3 cannot read
+        raise CLIError(f"{exc.path} is unusable: {exc.reason}") from None
     found = None
     if "opponent_slots" in kwargs:
         found = "mlp"
@@ -95,29 +102,98 @@ def _method_of(path: Path, override: str) -> str:
     return override
 
 
+def _run_of(path: Path) -> Path | None:
+    """The run folder that a model file lies in (``RUN/model.zip``, ``RUN/checkpoints/*``, ``RUN/stages/*``)."""
+    for folder in (path.parent, path.parent.parent):
+        if (folder / CONFIG).is_file():
+            return folder
+    return None
+
+
+def _newest_good_checkpoint(run_dir: Path) -> tuple[Path, dict] | None:
+    """The newest checkpoint of a run that passes the full check, found silently; ``None`` when none does."""
+    from .checkpoints import CheckpointError, CheckpointManager
+
+    try:
+        return CheckpointManager(run_dir / CHECKPOINTS, warn=lambda message: None).latest()
+    except CheckpointError:
+        return None
+
+
+def _is_final(state: dict, args: TrainArgs) -> bool:
+    """Whether a checkpoint was written at the end of the run's last stage: then it holds the weights of
+    ``model.zip``, which is written from the same model right after it with no update in between."""
+    return state.get("stage") == len(stages_of(args)) - 1 and bool(state.get("stage_done"))
+
+
+def _describe(checkpoint: tuple[Path, dict], args: TrainArgs) -> str:
+    """A checkpoint's path with its place in the run, for the console."""
+    path, state = checkpoint
+    final = ", the final weights" if _is_final(state, args) else ", before the end of training"
+    return (f"{path} (stage {state['stage'] + 1}/{len(stages_of(args))} {state['scenario']}, "
+            f"{state['steps']} env steps{final})")
+
+
+def _broken(error: CheckpointError, run_dir: Path | None) -> CLIError:
+    """The one-line error for an unusable model file, naming the newest good checkpoint of its run instead."""
+    message = f"{error.path} is unusable: {error.reason}"
+    if run_dir is None:
+        return CLIError(message)
+    checkpoint = _newest_good_checkpoint(run_dir)
+    if checkpoint is None:
+        return CLIError(f"{message}; run {run_dir} has no good checkpoint to evaluate instead")
+    return CLIError(f"{message}; evaluate the newest good checkpoint of run {run_dir} instead: "
+                    f"{_describe(checkpoint, load_config(run_dir)[0])}")
+
+
+def _run_model(run_dir: Path, args: TrainArgs) -> tuple[Path, Scenario]:
+    """The model file of a run folder to evaluate and the scenario it was trained on last.
+
+    A run still training (no ``model.zip`` yet) gives its newest good checkpoint. A broken ``model.zip`` is
+    replaced only by a checkpoint with the same weights, said on one line; an older policy is never evaluated
+    in its place (its numbers would pass for the run's), the error names it instead."""
+    from .checkpoints import CheckpointError, CheckpointManager, check_archive
+
+    model = run_dir / MODEL
+    if not model.is_file():
+        try:
+            latest = CheckpointManager(run_dir / CHECKPOINTS, warn=lambda m: print(m, flush=True)).latest()
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from None
+        if latest is None:
+            raise CLIError(f"{run_dir} has neither {MODEL} nor a checkpoint yet")
+        return latest[0], Scenario.parse(latest[1]["scenario"])
+    try:
+        check_archive(model)
+    except CheckpointError as exc:
+        checkpoint = _newest_good_checkpoint(run_dir)
+        if checkpoint is None or not _is_final(checkpoint[1], args):
+            raise _broken(exc, run_dir) from None
+        print(f"warning: {model} is unusable: {exc.reason}; evaluating {_describe(checkpoint, args)} instead",
+              flush=True)
+        return checkpoint[0], Scenario.parse(checkpoint[1]["scenario"])
+    return model, stages_of(args)[-1]
+
+
 def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> PolicyRef:
-    """A run folder (its final model, else its newest good checkpoint) or a model / checkpoint ``.zip``."""
-    from .checkpoints import CheckpointError, CheckpointManager, read_model_info, read_trainer_state
+    """A run folder (its final model, else its newest good checkpoint) or a model / checkpoint ``.zip``; a
+    broken model file is a :class:`CLIError` that names the newest good checkpoint of its run."""
+    from .checkpoints import CheckpointError, check_archive, read_model_info, read_trainer_state
 
     path = Path(target)
     if path.is_dir():
         args, _ = load_config(path)
-        model = path / MODEL
-        if not model.is_file():
-            latest = CheckpointManager(path / CHECKPOINTS, warn=lambda m: print(m, flush=True)).latest()
-            if latest is None:
-                raise CLIError(f"{path} has neither {MODEL} nor a checkpoint yet")
-            model = latest[0]
-            state = latest[1]
-            trained_on = Scenario.parse(state["scenario"])
-        else:
-            trained_on = stages_of(args)[-1]
         if task not in ("auto", args.task):
             raise CLIError(f"{path} was trained on {args.task}, not {task}")
+        model, trained_on = _run_model(path, args)
         found = _method_of(model, method)
         return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path)
     if not path.is_file():
         raise CLIError(f"no such run folder or model file: {target}")
+    try:
+        check_archive(path)
+    except CheckpointError as exc:
+        raise _broken(exc, _run_of(path)) from None
     found = _method_of(path, method)
     try:
         state = read_trainer_state(path)

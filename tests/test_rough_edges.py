@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 import evaluate  # noqa: E402
 from envs import make_vec_env  # noqa: E402
+from rgr_cli.errors import CLIError  # noqa: E402
 from sb3_rgr import RGRPPO  # noqa: E402
 
 th.set_num_threads(1)
@@ -85,3 +89,82 @@ def test_minibatch_of_one_agent_teams_has_two_rows():
     assert batch_size(TrainArgs(n_envs=2, n_steps=4, n_minibatches=16), 1) == 2
     assert batch_size(TrainArgs(n_envs=2, n_steps=4, n_minibatches=16), 3) == 3
     assert _model("cpf-rgr", "predator-prey", 1, 2).batch_size == 2
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """A finished 2v1 run with checkpoints after each of its two updates (32 and 64 env steps)."""
+    run = tmp_path_factory.mktemp("run") / "pp"
+    subprocess.run([sys.executable, "train.py", "--agents", "2", "--opponents", "1", "--total-timesteps", "64",
+                    "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "8", "--n-hops", "1", "--n-minibatches", "2",
+                    "--max-cycles", "8", "--eval-episodes", "0", "--checkpoint-every", "1", "--run-dir", str(run)],
+                   cwd=ROOT, env=_env(), check=True, capture_output=True, timeout=300)
+    return run
+
+
+def _broken_copy(run: Path, tmp_path: Path, *broken: str, garbage: bool = False) -> Path:
+    """A copy of ``run`` with the named files cut in half (or overwritten with bytes that are no zip)."""
+    copy = tmp_path / run.name
+    shutil.copytree(run, copy)
+    for name in broken:
+        path = copy / name
+        data = path.read_bytes()
+        path.write_bytes(os.urandom(len(data)) if garbage else data[: len(data) // 2])
+    return copy
+
+
+FINAL, OLDER = "checkpoints/ckpt_s00_000000000064.zip", "checkpoints/ckpt_s00_000000000032.zip"
+
+
+def _evaluate_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "evaluate.py", *args, "--episodes", "2", "--no-references"], cwd=ROOT,
+                          env=_env(), capture_output=True, text=True, timeout=300)
+
+
+def test_run_with_a_truncated_model_evaluates_the_final_checkpoint(finished_run, tmp_path, capsys):
+    run = _broken_copy(finished_run, tmp_path, "model.zip")
+    assert evaluate.main([str(run), "--episodes", "2", "--no-references", "--out-dir", str(tmp_path / "out")]) == 0
+    (warning,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning")]
+    assert f"{run / 'model.zip'} is unusable: missing ['data', 'policy.pth']" in warning
+    assert f"evaluating {run / FINAL} (stage 1/1 2v1, 64 env steps, the final weights) instead" in warning
+    (row,) = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert (row["policy"], row["scenario"], row["episodes"]) == ("CPF-RGR", "2v1", 2)
+
+
+def test_run_with_a_garbage_model_names_the_older_checkpoint(finished_run, tmp_path):
+    # The final checkpoint is broken too: an older policy is named, never evaluated in the final one's place.
+    run = _broken_copy(finished_run, tmp_path, "model.zip", FINAL, garbage=True)
+    result = _evaluate_cli(str(run), "--out-dir", str(tmp_path / "out"))
+    assert result.returncode == 2 and result.stdout == "", result.stderr
+    (line,) = result.stderr.splitlines()
+    assert line.startswith(f"error: {run / 'model.zip'} is unusable: BadZipFile") and line.endswith(
+        f"evaluate the newest good checkpoint of run {run} instead: {run / OLDER} (stage 1/1 2v1, 32 env steps, "
+        "before the end of training)")
+
+
+def test_truncated_bare_model_file_names_the_checkpoint_to_evaluate(finished_run, tmp_path):
+    run = _broken_copy(finished_run, tmp_path, "model.zip")
+    result = _evaluate_cli(str(run / "model.zip"), "--out-dir", str(tmp_path / "out"))
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.splitlines()
+    assert line.startswith(f"error: {run / 'model.zip'} is unusable: missing") and line.endswith(
+        f"{run / FINAL} (stage 1/1 2v1, 64 env steps, the final weights)")
+
+
+def test_broken_model_without_any_good_checkpoint(finished_run, tmp_path):
+    run = _broken_copy(finished_run, tmp_path, "model.zip", FINAL, OLDER)
+    with pytest.raises(CLIError, match=f"unusable: .*; run {run} has no good checkpoint to evaluate instead$"):
+        evaluate.main([str(run), "--episodes", "1"])
+    (run / "model.zip").unlink()  # a run still training, every checkpoint broken
+    with pytest.raises(CLIError, match="no loadable checkpoint in .* \\(all broken: "):
+        evaluate.main([str(run), "--episodes", "1"])
+    garbage = tmp_path / "garbage.zip"
+    garbage.write_bytes(os.urandom(3000))
+    with pytest.raises(CLIError, match=f"^{garbage} is unusable: BadZipFile: File is not a zip file"):
+        evaluate.main([str(garbage), "--task", "predator-prey", "--episodes", "1"])
+    sound = tmp_path / "sound.zip"  # every CRC right, but SB3 cannot read its data
+    with zipfile.ZipFile(sound, "w") as archive:
+        archive.writestr("data", "not json")
+        archive.writestr("policy.pth", b"")
+    with pytest.raises(CLIError, match=f"^{sound} is unusable: JSONDecodeError"):
+        evaluate.main([str(sound), "--task", "predator-prey", "--episodes", "1"])
