@@ -157,6 +157,9 @@ class TrainArgs:
     critic_graph: bool = True
     """cpf-rgr with its own value extractor: give that one the opponent graph too (--no-critic-graph: a
     TRANSFER-sized value extractor, 1.3x faster per update but it learned as slowly as a shared one in a pilot)."""
+    opponent_summary: Literal["lstm", "mean"] = "lstm"
+    """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
+    opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
     max_cycles: int = 50
     """Episode limit in steps."""
     reward: Reward | None = None
@@ -213,7 +216,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
-    "reward", "share_extractor", "critic_graph",
+    "reward", "share_extractor", "critic_graph", "opponent_summary",
 )
 
 
@@ -254,6 +257,8 @@ def validate_train(args: TrainArgs) -> None:
     """Raise :class:`CLIError` naming the first bad option."""
     _require(args.task in TASK_NAMES, f"unknown task {args.task!r}; choose one of {TASK_NAMES}")
     _require(args.method in METHOD_NAMES, f"unknown method {args.method!r}; choose one of {METHOD_NAMES}")
+    _require(args.opponent_summary in ("lstm", "mean"),
+             f"unknown opponent summary {args.opponent_summary!r}; choose lstm or mean")
     _require(args.reward is None or args.reward in REWARD_NAMES,
              f"unknown reward {args.reward!r}; choose one of {REWARD_NAMES}")
     for name in ("agents", "opponents"):

@@ -41,7 +41,7 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
                     opponent_slots=first_stage.n_opponents)
     return dict(
         hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
-        comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr",
+        comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
         share_features_extractor=args.share_extractor,
         critic_opponent_graph=None if args.share_extractor else args.method == "cpf-rgr" and args.critic_graph,
     )

@@ -12,6 +12,7 @@ from sb3_rgr.modules import (
     AgentGraphReasoning,
     OpponentGraphReasoning,
     OpponentLSTM,
+    OpponentMean,
     StatePredictor,
     TeamCommunication,
     mlp,
@@ -20,6 +21,7 @@ from sb3_rgr.modules import (
 )
 
 LSTM_ORDERS = ("nearest", "index")
+OPPONENT_SUMMARIES = ("lstm", "mean")
 
 
 def check_team_rows(team: th.Tensor, n_agents: int) -> None:
@@ -76,6 +78,8 @@ class RGRExtractor(BaseFeaturesExtractor):
     :param opponent_graph: ``True`` for CPF-RGR, ``False`` for TRANSFER
     :param lstm_order: order of the alive opponents in the LSTM's input: ``"nearest"`` first (the
         default; the model is then invariant to the slot order of the opponents) or slot ``"index"``
+    :param opponent_summary: how ``H_opp`` becomes ``h^r``: the paper's ``"lstm"``, or ``"mean"`` (a projected
+        mean over the alive opponents, :class:`~sb3_rgr.modules.OpponentMean`; an ablation)
     """
 
     def __init__(
@@ -88,10 +92,14 @@ class RGRExtractor(BaseFeaturesExtractor):
         comm_range: float | None = None,
         opponent_graph: bool = True,
         lstm_order: str = "nearest",
+        opponent_summary: str = "lstm",
     ):
         layout.check_space(observation_space)
         if lstm_order not in LSTM_ORDERS:
             raise ValueError(f"unknown lstm_order {lstm_order!r}; choose one of {LSTM_ORDERS}")
+        if opponent_summary not in OPPONENT_SUMMARIES:
+            raise ValueError(f"unknown opponent_summary {opponent_summary!r}; choose one of {OPPONENT_SUMMARIES}")
+        self.opponent_summary = opponent_summary
         self.lstm_order = lstm_order
         super().__init__(observation_space, features_dim=2 * hidden_dim)
         self_dim = observation_space[layout.SELF].shape[0]
@@ -106,7 +114,8 @@ class RGRExtractor(BaseFeaturesExtractor):
             self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim)
             self.predictor = StatePredictor(hidden_dim)
             self.lstm_dim = max(hidden_dim // 2, 1) if lstm_dim is None else lstm_dim
-            self.opponent_lstm = OpponentLSTM(hidden_dim, self.lstm_dim)
+            summary = OpponentLSTM if opponent_summary == "lstm" else OpponentMean
+            self.opponent_lstm = summary(hidden_dim, self.lstm_dim)
         fusion_in = self.agent_graph.output_dim + (self.lstm_dim if opponent_graph else 0)
         self.fusion = mlp(fusion_in, hidden_dim)
         self.communication = TeamCommunication(hidden_dim, n_heads=n_heads, n_hops=n_hops)

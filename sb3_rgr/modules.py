@@ -272,6 +272,33 @@ class OpponentLSTM(nn.Module):
         return h_r * (n_alive > 0)[:, None]
 
 
+class OpponentMean(nn.Module):
+    """Ablation of :class:`OpponentLSTM`: ``h^r_i = tanh(W mean_j H_opp_ij)`` over the alive opponents (zero when
+    none is alive), order-free by construction; same signature and output size as the LSTM.
+
+    :param hidden_dim: ``d``, the input size
+    :param state_dim: the size of ``h^r`` (``d`` when ``None``)
+    """
+
+    def __init__(self, hidden_dim: int, state_dim: int | None = None):
+        super().__init__()
+        self.proj = nn.Linear(hidden_dim, hidden_dim if state_dim is None else state_dim)
+
+    def forward(
+        self, h_opp: th.Tensor, opponents_mask: th.Tensor, order_key: th.Tensor | None = None
+    ) -> th.Tensor:
+        """
+        :param h_opp: ``(R, M, d)``
+        :param opponents_mask: ``(R, M)``
+        :param order_key: ignored (a mean has no order)
+        :return: ``(R, state_dim)``
+        """
+        mask = opponents_mask.to(h_opp.dtype)
+        n_alive = mask.sum(dim=1, keepdim=True)
+        mean = (h_opp * mask[..., None]).sum(dim=1) / n_alive.clamp(min=1.0)
+        return th.tanh(self.proj(mean)) * (n_alive > 0)
+
+
 class TeamCommunication(nn.Module):
     """Interaction module (eq 9): transformer attention among teammates, repeated ``n_hops`` times.
 

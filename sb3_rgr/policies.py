@@ -19,7 +19,8 @@ from sb3_rgr.distributions import FastCategoricalDistribution
 from sb3_rgr.extractor import RGRExtractor
 from sb3_rgr.flat import EntityMLPExtractor
 
-EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order")
+EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order",
+                  "opponent_summary")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -171,11 +172,13 @@ class RGRPolicy(TeamPolicy):
     :param comm_range: communication radius (``None``: unlimited)
     :param opponent_graph: ``True`` for CPF-RGR, ``False`` for the TRANSFER baseline
     :param lstm_order: ``"nearest"``: the opponent LSTM reads the alive opponents nearest-first; ``"index"``: slot order
+    :param opponent_summary: ``"lstm"`` (the paper) or ``"mean"`` (ablation: a projected mean over the alive
+        opponents instead of the LSTM)
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
     :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
-    :param features_extractor_kwargs: further extractor arguments (not the seven above)
+    :param features_extractor_kwargs: further extractor arguments (not the eight above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
         predictions come from the actor's extractor
     :param optimizer_class: the optimizer
@@ -198,6 +201,7 @@ class RGRPolicy(TeamPolicy):
         comm_range: float | None = None,
         opponent_graph: bool = True,
         lstm_order: str = "nearest",
+        opponent_summary: str = "lstm",
         critic_opponent_graph: bool | None = None,
         features_extractor_class: type[RGRExtractor] = RGRExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
@@ -218,6 +222,7 @@ class RGRPolicy(TeamPolicy):
             comm_range=comm_range,
             opponent_graph=opponent_graph,
             lstm_order=lstm_order,
+            opponent_summary=opponent_summary,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:

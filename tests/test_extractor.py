@@ -259,3 +259,27 @@ def test_sizes_are_policy_kwargs_and_recorded():
 def test_policy_rejects_spaces_outside_the_layout():
     with pytest.raises(ValueError, match="Dict observation space"):
         RGRPolicy(spaces.Box(-1, 1, (4,)), spaces.Discrete(5), lambda _: 1e-3)
+
+
+def test_mean_opponent_summary_ablation():
+    """opponent_summary="mean" replaces the LSTM by a projected mean: no LSTM weights, order-free, zero with no
+    opponent alive, dead opponents ignored, recorded in the policy's constructor parameters."""
+    space = layout.make_space(3, 4)
+    mean = RGRExtractor(space, opponent_summary="mean", **SMALL)
+    assert not any(isinstance(m, th.nn.LSTM) for m in mean.modules())
+    pos, vel, opp_pos, opp_vel, alive = random_world(3, 3, 4)
+    obs = team_obs(pos, vel, opp_pos, opp_vel, alive)
+    perm = th.tensor([2, 0, 3, 1])
+    permuted = team_obs(pos, vel, opp_pos[:, perm], opp_vel[:, perm], alive[:, perm])
+    f, p = mean.forward_with_predictions(obs)
+    f2, p2 = mean.forward_with_predictions(permuted)
+    assert th.allclose(f2, f, atol=1e-5) and th.allclose(p2, p[:, perm], atol=1e-5)
+    h_opp = th.randn(2, 4, SMALL["hidden_dim"])
+    mask = th.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    h_r = mean.opponent_lstm(h_opp, mask)
+    expected = th.tanh(mean.opponent_lstm.proj(h_opp[0, [0, 2]].mean(dim=0)))
+    assert th.allclose(h_r[0], expected, atol=1e-6) and th.equal(h_r[1], th.zeros_like(h_r[1]))
+    policy = make_policy(3, 4, opponent_summary="mean")
+    assert policy._get_constructor_parameters()["opponent_summary"] == "mean"
+    with pytest.raises(ValueError, match="unknown opponent_summary"):
+        RGRExtractor(space, opponent_summary="max", **SMALL)
