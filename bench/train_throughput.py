@@ -10,7 +10,7 @@ resident memory is its own. Prints a Markdown table:
 * peak resident memory of each such process;
 * forward + backward cost per agent row of the CPF-RGR policy at a fixed row batch as the team grows.
 
-Usage: ``python bench/train_throughput.py [--quick] [--iterations 3]``
+Usage: ``python bench/train_throughput.py [--quick] [--iterations 3] [--hidden-dim 128] [--device cuda]``
 """
 
 from __future__ import annotations
@@ -65,7 +65,8 @@ def rgr_kwargs(hidden_dim: int | None) -> dict:
     return {} if hidden_dim is None else {"hidden_dim": hidden_dim}
 
 
-def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim: int | None, repeats: int) -> dict:
+def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim: int | None, repeats: int,
+               device: str = "cpu") -> dict:
     """Iterations of one rollout + one update, after a warm-up one; the median iteration counts (this
     VM's speed wanders by 10-20 % from one second to the next). Runs inside the measuring subprocess."""
     from stable_baselines3 import PPO
@@ -77,7 +78,7 @@ def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim
     n_agents, n_opponents = SCENARIOS[scenario]
     env = make_vec_env("predator-prey", n_envs, n_agents=n_agents, n_opponents=n_opponents, seed=0)
     rows = env.num_envs * n_steps
-    common = dict(n_steps=n_steps, batch_size=rows // 32, n_epochs=4, seed=0, device="cpu")
+    common = dict(n_steps=n_steps, batch_size=rows // 32, n_epochs=4, seed=0, device=device)
     if method == "mlp":
         model = PPO("MlpPolicy", FlattenDictVecEnv(env), **common)
     else:
@@ -104,22 +105,22 @@ def train_once(method: str, scenario: str, n_envs: int, n_steps: int, hidden_dim
     }
 
 
-def row_cost(scenario: str, n_rows: int, hidden_dim: int | None, repeats: int) -> float:
+def row_cost(scenario: str, n_rows: int, hidden_dim: int | None, repeats: int, device: str = "cpu") -> float:
     """Microseconds of forward + backward per agent row of the CPF-RGR policy."""
     from sb3_rgr.policies import RGRPolicy
 
     n_agents, n_opponents = SCENARIOS[scenario]
     space = layout.make_space(n_agents, n_opponents)
-    policy = RGRPolicy(space, spaces.Discrete(5), lambda _: 1e-4, **rgr_kwargs(hidden_dim))
+    policy = RGRPolicy(space, spaces.Discrete(5), lambda _: 1e-4, **rgr_kwargs(hidden_dim)).to(device)
     rng = np.random.default_rng(0)
     n_rows -= n_rows % n_agents
     obs = {k: rng.normal(size=(n_rows, *s.shape)).astype(np.float32) for k, s in space.spaces.items()}
     obs[layout.ALLIES_MASK][:] = 1.0
     obs[layout.OPPONENTS_MASK] = (rng.random((n_rows, n_opponents)) < 0.8).astype(np.float32)
     obs[layout.TEAM] = np.repeat(np.arange(n_rows // n_agents, dtype=np.float32), n_agents)[:, None].repeat(2, 1)
-    obs_t = {k: th.as_tensor(v) for k, v in obs.items()}
-    actions = th.as_tensor(rng.integers(5, size=n_rows))
-    targets = th.as_tensor(rng.normal(size=(n_rows, n_opponents, 2)).astype(np.float32))
+    obs_t = {k: th.as_tensor(v, device=device) for k, v in obs.items()}
+    actions = th.as_tensor(rng.integers(5, size=n_rows), device=device)
+    targets = th.as_tensor(rng.normal(size=(n_rows, n_opponents, 2)).astype(np.float32), device=device)
 
     def step() -> None:
         values, log_prob, entropy, pred = policy.evaluate_actions_with_predictions(obs_t, actions)
@@ -128,10 +129,18 @@ def row_cost(scenario: str, n_rows: int, hidden_dim: int | None, repeats: int) -
         loss.backward()
 
     step()
+    _synchronize(device)
     start = time.perf_counter()
     for _ in range(repeats):
         step()
+    _synchronize(device)
     return (time.perf_counter() - start) / repeats / n_rows * 1e6
+
+
+def _synchronize(device: str) -> None:
+    """Wait for the device's queued kernels, so that a timer around them measures them."""
+    if th.device(device).type == "cuda":
+        th.cuda.synchronize()
 
 
 def cpu_name() -> str:
@@ -150,13 +159,14 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="16 envs x 16 steps instead of 128 x 128")
     parser.add_argument("--hidden-dim", type=int, default=None, help="RGRPolicy hidden_dim (default: the policy's)")
     parser.add_argument("--iterations", type=int, default=3, help="timed iterations per method (median reported)")
+    parser.add_argument("--device", default="cpu", help="torch device of the models (cpu, cuda)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     n_envs, n_steps = (16, 16) if args.quick else (128, 128)
 
     if args.child:
         method, scenario = args.child.split(":")
-        print(json.dumps(train_once(method, scenario, n_envs, n_steps, args.hidden_dim, args.iterations)))
+        print(json.dumps(train_once(method, scenario, n_envs, n_steps, args.hidden_dim, args.iterations, args.device)))
         return
 
     from sb3_rgr.policies import RGRPolicy
@@ -166,15 +176,17 @@ def main() -> None:
     for scenario in ("pp5v2", "pp20v6"):
         for method in METHODS:
             cmd = [sys.executable, __file__, "--child", f"{method}:{scenario}"]
-            cmd += ["--iterations", str(args.iterations)] + (["--quick"] if args.quick else [])
+            cmd += ["--iterations", str(args.iterations), "--device", args.device] + (["--quick"] if args.quick else [])
             cmd += [] if args.hidden_dim is None else ["--hidden-dim", str(args.hidden_dim)]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
             results[method, scenario] = json.loads(out.strip().splitlines()[-1])
             print(f"{scenario} {method}: {results[method, scenario]}", file=sys.stderr)
 
-    costs = {s: row_cost(s, 2560, args.hidden_dim, 3 if args.quick else 10) for s in SCENARIOS}
+    costs = {s: row_cost(s, 2560, args.hidden_dim, 3 if args.quick else 10, args.device) for s in SCENARIOS}
 
-    print(f"machine: {platform.platform()}, {cpu_name()}, torch {th.__version__}, 1 torch thread")
+    gpu = f", {th.cuda.get_device_name()}" if th.device(args.device).type == "cuda" else ""
+    print(f"machine: {platform.platform()}, {cpu_name()}{gpu}, torch {th.__version__}, 1 torch thread, "
+          f"device {args.device}")
     sizes = RGRPolicy(layout.make_space(5, 2), spaces.Discrete(5), lambda _: 1e-4, **rgr_kwargs(args.hidden_dim))
     print(
         f"rollout: {n_envs} envs x {n_steps} steps, update: 4 epochs x 32 minibatches; "

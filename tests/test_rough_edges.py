@@ -168,3 +168,110 @@ def test_broken_model_without_any_good_checkpoint(finished_run, tmp_path):
         archive.writestr("policy.pth", b"")
     with pytest.raises(CLIError, match=f"^{sound} is unusable: JSONDecodeError"):
         evaluate.main([str(sound), "--task", "predator-prey", "--episodes", "1"])
+
+
+@pytest.mark.parametrize("cuda, asked, picked", [
+    (True, "auto", "cuda"), (True, "cuda", "cuda"), (True, "cpu", "cpu"), (False, "auto", "cpu"), (False, "cpu", "cpu"),
+])
+def test_device_resolution(monkeypatch, cuda, asked, picked):
+    from rgr_cli.model import resolve_device
+
+    monkeypatch.setattr(th.cuda, "is_available", lambda: cuda)
+    assert resolve_device(asked) == picked
+
+
+def test_cuda_asked_without_cuda_is_one_line(monkeypatch):
+    from rgr_cli.model import resolve_device
+
+    monkeypatch.setattr(th.cuda, "is_available", lambda: False)
+    with pytest.raises(CLIError, match="--device cuda was asked for but torch sees no CUDA device"):
+        resolve_device("cuda")
+
+
+def test_fused_kernels_take_cpu_tensors_only(monkeypatch):
+    from sb3_rgr import kernels
+
+    monkeypatch.setattr(kernels, "ops", lambda: object())  # as if the extension were built
+    assert kernels.usable(th.zeros(2, 3))
+    assert not kernels.usable(th.zeros(2, 3, device="meta"))
+    assert not kernels.usable(th.zeros(2, 3, dtype=th.float16))
+
+
+class OnAccelerator(th.Tensor):
+    """A CPU tensor that says it lives on a GPU: what the device checks of the plugin see on CUDA."""
+
+    @property
+    def device(self) -> th.device:
+        return th.device("cuda", 0)
+
+
+class CudaStandIn(th.overrides.TorchFunctionMode):
+    """Runs on CPU every tensor created for the CUDA device, and records that it was asked for."""
+
+    def __init__(self):
+        super().__init__()
+        self.created: list[str] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = dict(kwargs or {})
+        if kwargs.get("device") is not None and th.device(kwargs["device"]).type == "cuda":
+            self.created.append(func.__name__)
+            kwargs["device"] = "cpu"
+        return func(*args, **kwargs)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_tensors_off_the_cpu_take_the_pytorch_path_and_create_on_their_device(monkeypatch, shared):
+    from sb3_rgr import kernels
+
+    model = _model("cpf-rgr", "predator-prey", 3, 2, n_envs=3)
+    obs, _ = model.policy.obs_to_tensor(model.env.reset())
+    obs["opponents_mask"][0, 1] = 0.0  # a dead opponent: the masked branches run too
+    actions = th.zeros(9, dtype=th.long)
+    on_cpu = model.policy.evaluate_actions_with_predictions(obs, actions)
+    fused = []
+    for name in ("PairAttention", "TeamAttentionHop"):
+        function = getattr(kernels, name)
+        monkeypatch.setattr(function, "apply", lambda *args, f=function.apply, n=name: fused.append(n) or f(*args))
+    model.policy.evaluate_actions_with_predictions(obs, actions)
+    if kernels.ops() is not None:
+        assert set(fused) == {"PairAttention", "TeamAttentionHop"}
+    fused.clear()
+    with CudaStandIn() as stand_in:
+        off_cpu = model.policy.evaluate_actions_with_predictions({k: v.as_subclass(OnAccelerator)
+                                                                  for k, v in obs.items()}, actions)
+    assert fused == [] and stand_in.created, "no fused CPU kernel off the CPU; new tensors follow the input's device"
+    for expected, got in zip(on_cpu, off_cpu):
+        assert isinstance(got, OnAccelerator)
+        th.testing.assert_close(got.as_subclass(th.Tensor), expected, rtol=1e-5, atol=1e-5)
+
+
+FACTORIES = {"zeros", "ones", "empty", "full", "arange", "eye", "tensor", "as_tensor", "linspace", "rand", "randn",
+             "randint", "randperm"}
+CPU_ONLY = {("sb3_rgr/kernels/__init__.py", "empty")}  # the "no mask" argument of the CPU kernels themselves
+
+
+def _calls(folder: str):
+    import ast
+
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+                yield str(path.relative_to(ROOT)), node
+
+
+@pytest.mark.parametrize("folder", ["sb3_rgr", "rgr_cli"])
+def test_no_tensor_is_created_or_read_as_if_on_cpu(folder):
+    import ast
+
+    homeless, unmoved = [], []
+    for path, call in _calls(folder):
+        func = call.func
+        torch_call = isinstance(func.value, ast.Name) and func.value.id in ("th", "torch")
+        if torch_call and func.attr in FACTORIES and (path, func.attr) not in CPU_ONLY:
+            if not any(k.arg == "device" for k in call.keywords):
+                homeless.append(f"{path}:{call.lineno} th.{func.attr} without device=")
+        if func.attr == "numpy" and not (isinstance(func.value, ast.Call) and isinstance(func.value.func, ast.Attribute)
+                                         and func.value.func.attr == "cpu"):
+            unmoved.append(f"{path}:{call.lineno} .numpy() without .cpu()")
+    assert homeless + unmoved == []
