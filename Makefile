@@ -2,7 +2,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: train test lint bench clean
+.PHONY: train test lint bench reproduce clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ train: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	WANDB_MODE=disabled $(PY) -m pytest -q
+
+# The reproduction study (docs/RESULTS.md); run it again after a crash and it resumes.
+reproduce: $(VENV)/.installed
+	$(PY) sweep.py --study paper --name paper_study --results docs/RESULTS.md $$(test -d runs/paper_study/tune && echo --resume)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

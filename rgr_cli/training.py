@@ -16,6 +16,10 @@ from .errors import CLIError
 from .parsing import TrainInvocation
 from .stats import Summary
 
+TEST_SEED = 10_000
+"""Seed of the test episodes after training (distinct from every training seed): every run of a scenario, and
+every reference team, plays the same episodes."""
+
 
 def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any]], None] | None = None) -> int:
     """Train the run of ``invocation`` to its budget and print its evaluation table; return the exit status.
@@ -83,7 +87,7 @@ def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
           flush=True)
     summaries = evaluate(
         args.task, [policy.trained_on], [policy], REFERENCES, args.eval_episodes, args.eval_envs,
-        seed=10_000, max_cycles=args.max_cycles, device=resolve_device(args.device),
+        seed=TEST_SEED, max_cycles=args.max_cycles, device=resolve_device(args.device),
     )
     table = results_table(summaries, title=f"{args.task}, {args.eval_episodes} test episodes (95% CI)")
     paths = write_results(summaries, run_dir / runs.EVAL, table)

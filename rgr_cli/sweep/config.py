@@ -12,8 +12,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from ..config import DEFAULT_SIZES, METHOD_NAMES, TASK_NAMES, Method, Scenario, Task, parse_scenarios
 from ..errors import CLIError
@@ -76,6 +78,13 @@ class SweepArgs:
     """--search: env steps every trial gets before ASHA may stop it (default: a quarter of the budget)."""
     report_every: float = 30.0
     """Seconds between two tables of the live view (one line per trial)."""
+    study: Literal["none", "paper", "smoke"] = "none"
+    """A fixed study instead of a grid: paper = the reproduction of the paper's Tables I and III with the ablations
+    (both tasks, CPF-RGR, TRANSFER and MLP, --seeds; docs/RESULTS.md); smoke = its smallest form (one scenario)."""
+    study_steps: int = 160_000
+    """Env steps of every curriculum stage of a study's trials (a curriculum of two stages trains twice this)."""
+    results: str | None = None
+    """Where a study writes its RESULTS.md (default: ROOT/NAME/RESULTS.md)."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +102,18 @@ class Point:
     command: tuple[str, ...]
     """The options of ``argv`` a user would type to train the same run alone (without the sweep's logging,
     thread and device settings)."""
+    variant: str = ""
+    """A study's ablation of the method (e.g. ``no intrinsic reward``); empty for the method itself."""
+    evaluations: tuple[tuple[str, int, str], ...] = ()
+    """Evaluations the trial runs after training, besides train.py's own: ``(name, stage, scenarios)`` plays the
+    model of curriculum stage ``stage`` (1-based) on the comma-separated ``scenarios`` and writes
+    ``RUN/eval/{name}.{md,csv,json}``."""
+
+    @property
+    def label(self) -> str:
+        from ..config import METHOD_LABELS
+
+        return f"{METHOD_LABELS[self.method]}{f', {self.variant}' if self.variant else ''}"
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,6 +159,13 @@ def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
     _require(args.grace_steps is None or args.grace_steps >= 1, f"--grace-steps must be >= 1, got {args.grace_steps}")
     _require(args.report_every > 0, f"--report-every must be > 0, got {args.report_every}")
     _require(not args.resume or args.name is not None, "--resume needs the --name of the sweep to continue")
+    _require(args.study_steps >= 1, f"--study-steps must be >= 1, got {args.study_steps}")
+    if args.study != "none":
+        _require(not args.search, "--study runs a fixed grid; it cannot be combined with --search")
+        _require(not scenarios and not args.curriculum, "--study fixes its scenarios; drop --scenarios/--curriculum")
+        for option in train_argv:
+            _require(_flag_of(option) not in ("--total-timesteps", "--updates-per-stage"),
+                     f"{_flag_of(option)}: a study's budget is --study-steps per curriculum stage")
     if args.search:
         _require(len(args.methods) == 1 and len(args.seeds) == 1 and len(scenarios) <= 1,
                  "--search tunes one method on one scenario and seed; give one of each")
@@ -171,28 +199,36 @@ def _trial_defaults(args: SweepArgs, train_argv: list[str]) -> list[str]:
     return extra
 
 
-def grid(args: SweepArgs, train_argv: list[str], root: Path) -> list[Point]:
-    """The trials of the sweep, each validated with train.py's parser (first bad one: :class:`CLIError`)."""
+def make_point(args: SweepArgs, train_argv: Sequence[str], root: Path, task: str, method: str, seed: int, label: str,
+               size: Sequence[str], variant: str = "", variant_argv: Sequence[str] = (),
+               evaluations: tuple[tuple[str, int, str], ...] = ()) -> Point:
+    """One trial, validated with train.py's parser (a bad one: :class:`CLIError` naming the trial)."""
     from ..parsing import parse_train
 
+    slug = f"__{variant.replace(' ', '-')}" if variant else ""
+    key = f"{task}__{method}{slug}__{label}__{seed}"
+    run_dir = root / key
+    command = (*train_argv, *variant_argv, "--task", task, "--method", method, "--seed", str(seed), *size)
+    argv = (*command, *_trial_defaults(args, train_argv), "--wandb-group", sweep_name(args))
+    try:
+        parse_train([*argv, "--run-dir", str(run_dir)])
+    except CLIError as exc:
+        raise CLIError(f"trial {key}: {exc}") from None
+    return Point(key, method, seed, label, str(run_dir), argv, command, variant, evaluations)
+
+
+def grid(args: SweepArgs, train_argv: list[str], root: Path) -> list[Point]:
+    """The trials of the sweep, each validated with train.py's parser (first bad one: :class:`CLIError`)."""
     points = []
     for label in _scenario_labels(args):
+        if args.curriculum:
+            size = ["--curriculum", args.curriculum]
+        else:
+            scenario = Scenario.parse(label)
+            size = ["--agents", str(scenario.n_agents), "--opponents", str(scenario.n_opponents)]
         for method in args.methods:
             for seed in args.seeds:
-                key = f"{args.task}__{method}__{label}__{seed}"
-                run_dir = root / key
-                if args.curriculum:
-                    size = ["--curriculum", args.curriculum]
-                else:
-                    scenario = Scenario.parse(label)
-                    size = ["--agents", str(scenario.n_agents), "--opponents", str(scenario.n_opponents)]
-                command = (*train_argv, "--task", args.task, "--method", method, "--seed", str(seed), *size)
-                argv = (*command, *_trial_defaults(args, train_argv), "--wandb-group", sweep_name(args))
-                try:
-                    parse_train([*argv, "--run-dir", str(run_dir)])
-                except CLIError as exc:
-                    raise CLIError(f"trial {key}: {exc}") from None
-                points.append(Point(key, method, seed, label, str(run_dir), argv, command))
+                points.append(make_point(args, train_argv, root, args.task, method, seed, label, size))
     return points
 
 
@@ -228,7 +264,7 @@ def load_sweep(root: Path) -> tuple[SweepArgs, list[str]]:
 
 # Options that define what a sweep runs; --resume keeps the saved ones.
 STRUCTURAL = ("methods", "seeds", "scenarios", "task", "curriculum", "cpus_per_trial", "gpus_per_trial", "search",
-              "num_samples", "grace_steps")
+              "num_samples", "grace_steps", "study", "study_steps")
 
 
 def _prescan(argv: list[str]) -> argparse.Namespace:

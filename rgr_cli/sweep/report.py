@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import METHOD_LABELS
 from ..stats import mean_ci
 from ..tables import _markdown
 from .config import Point
@@ -26,14 +25,15 @@ FIELDS = ("task", "scenario", "method", "label", "seed", "n_seeds", "episodes", 
 REFERENCE_METHODS = ("greedy", "random")
 
 
-def _seed_row(point: Point, row: dict[str, Any]) -> dict[str, Any]:
-    return {"task": row["task"], "scenario": point.scenario, "method": point.method,
-            "label": METHOD_LABELS[point.method], "seed": point.seed, "n_seeds": 1, "episodes": row["episodes"],
+def seed_row(point: Point, row: dict[str, Any]) -> dict[str, Any]:
+    """A trial's evaluation row (one scenario) in the aggregate's columns."""
+    return {"task": row["task"], "scenario": row["scenario"], "method": point.method,
+            "label": point.label, "seed": point.seed, "n_seeds": 1, "episodes": row["episodes"],
             **{k: row[k] for k in ("mr", "mr_ci", "sr", "sr_low", "sr_high", "el", "el_ci")},
             "run_dir": point.run_dir}
 
 
-def _mean_row(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def mean_row(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Mean over seeds with a 95 % t interval across the seeds (the spread of the method, not of one test set)."""
     sr, sr_half = mean_ci([r["sr"] for r in rows])
     mr, mr_half = mean_ci([r["mr"] for r in rows])
@@ -46,44 +46,45 @@ def _mean_row(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "sr_high": high, "el": el, "el_ci": el_half, "run_dir": ""}
 
 
-def _reference_row(scenario: str, row: dict[str, Any]) -> dict[str, Any]:
-    return {"task": row["task"], "scenario": scenario, "method": row["method"], "label": row["policy"], "seed": "-",
-            "n_seeds": 0, "episodes": row["episodes"],
+def reference_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A reference team's evaluation row in the aggregate's columns."""
+    return {"task": row["task"], "scenario": row["scenario"], "method": row["method"], "label": row["policy"],
+            "seed": "-", "n_seeds": 0, "episodes": row["episodes"],
             **{k: row[k] for k in ("mr", "mr_ci", "sr", "sr_low", "sr_high", "el", "el_ci")}, "run_dir": ""}
 
 
 def collect(points: Sequence[Point]) -> tuple[list[dict[str, Any]], list[str]]:
-    """``(rows, missing)``: per-seed rows, then per method the mean over its seeds, then the reference teams, per
-    scenario in grid order; ``missing`` names the trials without a finished evaluation."""
+    """``(rows, missing)``: per-seed rows, then per method (and variant) the mean over its seeds, then the reference
+    teams, per scenario in grid order; ``missing`` names the trials without a finished evaluation."""
     rows: list[dict[str, Any]] = []
     missing = []
     for scenario in dict.fromkeys(p.scenario for p in points):
         references: dict[str, dict[str, Any]] = {}
-        for method in dict.fromkeys(p.method for p in points if p.scenario == scenario):
+        for label in dict.fromkeys(p.label for p in points if p.scenario == scenario):
             seeds = []
-            for point in (p for p in points if p.scenario == scenario and p.method == method):
+            for point in (p for p in points if p.scenario == scenario and p.label == label):
                 results = finished_results(Path(point.run_dir))
                 if not results:
                     missing.append(point.key)
                     continue
-                seeds.append(_seed_row(point, results[0]))
+                seeds.append(seed_row(point, results[0]))
                 for r in results[1:]:
                     if r["method"] in REFERENCE_METHODS:
-                        references.setdefault(r["method"], _reference_row(scenario, r))
+                        references.setdefault(r["method"], reference_row(r))
             rows += seeds
             if seeds:
-                rows.append(_mean_row(seeds))
+                rows.append(mean_row(seeds))
         rows += [references[m] for m in REFERENCE_METHODS if m in references]
     return rows, missing
 
 
-def _pm(value: float, half: float, digits: int) -> str:
+def fmt_pm(value: float, half: float, digits: int) -> str:
     if value is None or math.isnan(value):
         return "n/a"
     return f"{value:.{digits}f}" if math.isnan(half) else f"{value:.{digits}f} ± {half:.{digits}f}"
 
 
-def _sr(row: dict[str, Any]) -> str:
+def fmt_sr(row: dict[str, Any]) -> str:
     if math.isnan(row["sr_low"]):
         return f"{row['sr']:.1f} (1 seed)" if row["seed"] == "mean" else f"{row['sr']:.1f}"
     return f"{row['sr']:.1f} [{row['sr_low']:.1f}, {row['sr_high']:.1f}]"
@@ -98,8 +99,8 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     last = None
     for r in rows:
         seed = f"**mean of {r['n_seeds']}**" if r["seed"] == "mean" else str(r["seed"])
-        body.append([r["scenario"] if r["scenario"] != last else "", r["label"], seed, _pm(r["mr"], r["mr_ci"], 2),
-                     _sr(r), _pm(r["el"], r["el_ci"], 1), str(r["episodes"])])
+        body.append([r["scenario"] if r["scenario"] != last else "", r["label"], seed, fmt_pm(r["mr"], r["mr_ci"], 2),
+                     fmt_sr(r), fmt_pm(r["el"], r["el_ci"], 1), str(r["episodes"])])
         last = r["scenario"]
     return _markdown(header, body)
 
@@ -132,7 +133,7 @@ def curve_groups(points: Sequence[Point]) -> dict[str, dict[str, list[Path]]]:
     groups: dict[str, dict[str, list[Path]]] = {}
     for p in points:
         title = f"{p.key.split('__')[0]} {p.scenario}"
-        groups.setdefault(title, {}).setdefault(METHOD_LABELS[p.method], []).append(Path(p.run_dir))
+        groups.setdefault(title, {}).setdefault(p.label, []).append(Path(p.run_dir))
     return groups
 
 

@@ -3,6 +3,7 @@ search hyperparameters with Optuna and ASHA, and write the aggregate."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
@@ -11,10 +12,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..config import Scenario
 from ..errors import CLIError
 from .config import SEARCH_SPACE, TUNE_DIR, Point, SweepArgs, grid, save_sweep, search_flags, sweep_dir, sweep_name
 from .trial import run_trial
 
+WALL_FILE = "wall_s.txt"
 INSTALL_HINT = 'Ray Tune is not installed; install it with: pip install -e ".[sweep]"'
 
 
@@ -79,8 +82,8 @@ def _live_view_class():
         """One line per trial (method, seed, scenario, env steps, rolling SR), printed every ``every_s`` seconds
         and when a trial ends."""
 
-        def __init__(self, labels: dict[str, str], budget: int | None, every_s: float):
-            self.labels, self.budget, self.every_s = labels, budget, every_s
+        def __init__(self, labels: dict[str, str], budgets: dict[str, int], every_s: float):
+            self.labels, self.budgets, self.every_s = labels, budgets, every_s
             self.latest: dict[str, dict[str, Any]] = {}
             self.status: dict[str, str] = {}
             self.last_print = 0.0
@@ -96,7 +99,8 @@ def _live_view_class():
             for trial in trials:
                 result = self.latest.get(trial.trial_id, {})
                 steps = _fmt_steps(result.get("env_steps"))
-                budget = f"/{self.budget:,}" if self.budget else ""
+                budget = self.budgets.get(trial.config["point"]["key"])
+                budget = f"/{budget:,}" if budget else ""
                 sr = result.get("test_sr")
                 sr_text = f"test SR {sr:5.1f} %" if sr is not None else (
                     f"SR {100 * result['success']:5.1f} %" if "success" in result else "SR     -  ")
@@ -120,12 +124,11 @@ def _live_view_class():
     return LiveView
 
 
-def _budget(points: list[Point]) -> int | None:
+def _budget(point: Point) -> int:
     from ..parsing import parse_train
     from ..trainer import stage_budgets
 
-    args = parse_train([*points[0].argv, "--run-dir", points[0].run_dir]).args
-    return sum(stage_budgets(args))
+    return sum(stage_budgets(parse_train([*point.argv, "--run-dir", point.run_dir]).args))
 
 
 def _search_space():
@@ -145,11 +148,11 @@ def _tuner(args: SweepArgs, points: list[Point], root: Path):
     if args.resume and tune.Tuner.can_restore(str(tune_dir)):
         print(f"restoring the sweep from {tune_dir}", flush=True)
         return tune.Tuner.restore(str(tune_dir), trainable, resume_unfinished=True, resume_errored=True)
-    labels = {p.key: f"{p.method} {p.scenario} seed {p.seed}" for p in points}
-    budget = _budget(points)
+    labels = {p.key: f"{p.label} {p.scenario} seed {p.seed}" for p in points}
+    budgets = {p.key: _budget(p) for p in points}
     run_config = tune.RunConfig(
         name=TUNE_DIR, storage_path=str(root), verbose=0,
-        callbacks=[_live_view_class()(labels, budget, args.report_every)],
+        callbacks=[_live_view_class()(labels, budgets, args.report_every)],
         failure_config=tune.FailureConfig(max_failures=0),
     )
     if not args.search:
@@ -162,7 +165,7 @@ def _tuner(args: SweepArgs, points: list[Point], root: Path):
     from ray.tune.schedulers import ASHAScheduler
     from ray.tune.search.optuna import OptunaSearch
 
-    assert budget is not None
+    budget = budgets[points[0].key]
     grace = args.grace_steps or max(1, budget // 4)
     # ASHA stops a trial once it reaches max_t: one step past the budget lets a finished trial report its test SR.
     scheduler = ASHAScheduler(time_attr="env_steps", max_t=budget + 1, grace_period=min(grace, budget),
@@ -199,7 +202,12 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     """Run (or resume) the sweep; write its aggregate; return the exit status (1 when a trial failed)."""
     require_ray()
     root = sweep_dir(args)
-    points = grid(args, train_argv, root)
+    if args.study != "none":
+        from .study import study_points
+
+        points = study_points(args, train_argv, root)
+    else:
+        points = grid(args, train_argv, root)
     if not args.resume and (root / TUNE_DIR).exists():
         raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
     connect(args)
@@ -216,7 +224,7 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
         results = _tuner(args, points, root).fit()
     finally:
         ray.shutdown()
-    wall = time.monotonic() - start
+    wall = add_wall_time(root, time.monotonic() - start)
     failed = [r for r in results if r.error is not None]
     for r in failed:
         key = r.config["point"]["key"] if r.config else "?"
@@ -231,4 +239,46 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     from .report import write_aggregate
 
     write_aggregate(args, train_argv, points, root, wall)
+    if args.study != "none":
+        write_study_results(args, train_argv, points, root, wall)
     return 1 if failed else 0
+
+
+def add_wall_time(root: Path, seconds: float) -> float:
+    """Add this process's wall time to the sweep's total (``wall_s.txt``: a resumed sweep counts every part)."""
+    path = root / WALL_FILE
+    total = seconds + (float(path.read_text()) if path.is_file() else 0.0)
+    path.write_text(f"{total:.1f}\n")
+    return total
+
+
+def write_study_results(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:
+    """The reference teams on every scenario of the study (once, cached in ``references.json``), then RESULTS.md."""
+    from ..evaluation import REFERENCES, evaluate
+    from ..machine import describe
+    from ..parsing import parse_train
+    from ..training import TEST_SEED
+    from .study import ABLATIONS
+    from .study_report import study_rows, write_study
+
+    cache = root / "references.json"
+    stored = json.loads(cache.read_text()) if cache.is_file() else []
+    have = {(r["task"], r["scenario"]) for r in stored}
+    trial_args = parse_train([*points[0].argv, "--run-dir", points[0].run_dir]).args
+    wanted = sorted({(task, scenario) for (task, _, scenario) in study_rows(points)} - have)
+    for task, scenario in wanted:
+        summaries = evaluate(task, [Scenario.parse(scenario)], [], REFERENCES, trial_args.eval_episodes,
+                             trial_args.eval_envs, TEST_SEED, trial_args.max_cycles)
+        stored += [s.as_dict() for s in summaries]
+    cache.write_text(json.dumps(stored, indent=2))
+    references: dict[tuple[str, str], list[dict]] = {}
+    for r in stored:
+        references.setdefault((r["task"], r["scenario"]), []).append(r)
+    out = Path(args.results) if args.results else root / "RESULTS.md"
+    command = " ".join(["python sweep.py", "--study", args.study, "--name", root.name,
+                        "--seeds", *map(str, args.seeds), "--study-steps", str(args.study_steps),
+                        *(["--results", args.results] if args.results else []),
+                        *(["--", *train_argv] if train_argv else [])])
+    path = write_study(points, references, out, command, args.study_steps, args.seeds, wall, describe(),
+                       [name for name, _ in ABLATIONS])
+    print(f"study written: {path}", flush=True)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import runs
+from ..training import TEST_SEED
 from .config import search_flags
 
 LOG_SUFFIX = ".log"
@@ -88,20 +89,44 @@ def run_trial(config: dict[str, Any]) -> None:
 
     run_dir = trial_run_dir(config)
     argv = trial_argv(config, run_dir)
-    rows = finished_results(run_dir)
-    if rows is None:
-        if (run_dir / runs.CONFIG).is_file():
-            argv.append("--resume")
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        with open(run_dir.with_name(run_dir.name + LOG_SUFFIX), "a") as log, \
-                contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(run_dir.with_name(run_dir.name + LOG_SUFFIX), "a") as log, \
+            contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        rows = finished_results(run_dir)
+        if rows is None:
+            if (run_dir / runs.CONFIG).is_file():
+                argv.append("--resume")
             try:
                 status = run_training(parse_train(argv), on_update=lambda u: _report(_progress_metrics(u)))
             except CLIError as exc:
                 print(f"error: {exc}", flush=True)
                 raise RuntimeError(f"train.py failed for {run_dir}: {exc}") from None
-        if status != 0:
-            raise RuntimeError(f"train.py stopped with status {status} for {run_dir}; see its log")
-        rows = finished_results(run_dir)
+            if status != 0:
+                raise RuntimeError(f"train.py stopped with status {status} for {run_dir}; see its log")
+            rows = finished_results(run_dir)
+        run_evaluations(config["point"].get("evaluations", ()), run_dir)
     if rows:
         _report(_final_metrics(rows, run_dir))
+
+
+def run_evaluations(evaluations, run_dir: Path) -> None:
+    """The extra evaluations of a study trial (``Point.evaluations``), each written once to ``RUN/eval/{name}.*``
+    with the run's own test settings (``--eval-episodes``, ``--eval-envs``, the test seed of train.py)."""
+    from ..config import parse_scenarios
+    from ..evaluation import evaluate
+    from ..model import resolve_device
+    from ..tables import generalization_table, results_table, write_results
+
+    args, _ = runs.load_config(run_dir) if evaluations else (None, None)
+    for name, stage, scenarios in evaluations:
+        if (run_dir / runs.EVAL / f"{name}.json").is_file():
+            continue
+        model = next((run_dir / runs.STAGES).glob(f"stage{stage}_*.zip"))
+        policy = runs.resolve_policy(str(model))
+        summaries = evaluate(args.task, parse_scenarios(scenarios), [policy], (), args.eval_episodes,
+                             args.eval_envs, seed=TEST_SEED, max_cycles=args.max_cycles,
+                             device=resolve_device(args.device))
+        title = f"{args.task}, stage {stage} model of {run_dir.name}, {args.eval_episodes} test episodes (95% CI)"
+        table = generalization_table(summaries, title) if len(summaries) > 1 else results_table(summaries, title)
+        write_results(summaries, run_dir / runs.EVAL, table, stem=name)
+        print(table, flush=True)
