@@ -81,7 +81,7 @@ class SweepArgs:
     study: Literal["none", "paper", "smoke"] = "none"
     """A fixed study instead of a grid: paper = the reproduction of the paper's Tables I and III with the ablations
     (both tasks, CPF-RGR, TRANSFER and MLP, --seeds; docs/RESULTS.md); smoke = its smallest form (one scenario)."""
-    study_steps: int = 160_000
+    study_steps: int = 240_000
     """Env steps of every curriculum stage of a study's trials (a curriculum of two stages trains twice this)."""
     results: str | None = None
     """Where a study writes its RESULTS.md (default: ROOT/NAME/RESULTS.md)."""
