@@ -166,3 +166,37 @@ def test_help_documents_every_option():
     for option in ("--methods", "--seeds", "--scenarios", "--curriculum", "--address", "--cpus-per-trial",
                    "--gpus-per-trial", "--resume", "--search", "--num-samples", "--grace-steps", "--report-every"):
         assert option in done.stdout
+
+
+def test_smallest_study_writes_every_table_with_every_column_filled(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    done = sweep("--study", "smoke", "--seeds", "0", "--cpus", "2", "--root", str(tmp_path), "--name", "study",
+                 "--study-steps", "256", "--results", str(results), "--", "--n-envs", "8", "--n-steps", "16",
+                 "--hidden-dim", "16", "--n-minibatches", "2", "--max-cycles", "20", "--eval-episodes", "20",
+                 "--eval-envs", "10", timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    text = results.read_text()
+    for heading in ("## Table I: predator-prey", "## Table III: predator-prey", "## Ablations: predator-prey 3v1",
+                    "## Learning curves", "## Reading"):
+        assert heading in text
+    assert "python sweep.py --study smoke" in text and "Total wall time" in text
+    sections = {block.split("\n", 1)[0]: block for block in text.split("## ")[1:]}
+
+    def table_rows(block: str) -> list[list[str]]:
+        lines = [line for line in block.splitlines() if line.startswith("|")][2:]
+        return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+
+    table_one = table_rows(sections["Table I: predator-prey"])
+    means = [r for r in table_one if r[2].startswith("**mean of")]
+    assert [r[1] for r in means] == ["CPF-RGR", "TRANSFER", "MLP"]
+    assert all(cell for r in means for cell in r[1:]), means
+    assert {r[1] for r in table_one if r[2] == "-"} == {"Greedy (scripted)", "Random"}
+    table_three = table_rows(next(v for k, v in sections.items() if k.startswith("Table III")))
+    assert [r[0] for r in table_three] == ["3v1 (trained)", "3v2", "3v3", "2v1", "4v1"]
+    assert all(cell and cell != "-" for r in table_three for cell in r), table_three
+    ablations = table_rows(next(v for k, v in sections.items() if k.startswith("Ablations")))
+    assert len(ablations) == 6 and all(r[1] not in ("", "-") and r[2] not in ("", "-") for r in ablations)
+    assert (tmp_path / "RESULTS_predator-prey_curves.png").stat().st_size > 1000
+    # Every cell comes from a run folder with its config: 3 methods + 4 ablations, one seed.
+    configs = sorted((tmp_path / "study").glob("*/config.json"))
+    assert len(configs) == 7
