@@ -76,7 +76,7 @@ def test_tiny_grid_runs_two_trials_at_a_time_and_aggregates(tmp_path):
     check_exact_budgets(folder)
     check_aggregate(folder)
     assert "2 trials on Ray (2 CPUs, 1 per trial)" in done.stdout
-    assert "mlp 5v2 seed 1" in done.stdout and f"{BUDGET:,}/{BUDGET:,} env steps" in done.stdout
+    assert "MLP 5v2 seed 1" in done.stdout and f"{BUDGET:,}/{BUDGET:,} env steps" in done.stdout
     # Both trials were running at once at some moment of the live view.
     tables = done.stdout.split(" sweep: 2 trials")
     assert any(t.count("running") == 2 for t in tables), done.stdout
