@@ -133,6 +133,13 @@ def _compare(a: dict[str, Any], b: dict[str, Any]) -> str:
     return f"{a['label']} {a['sr']:.1f} % is {abs(gap):.1f} points {side} {b['label']} {b['sr']:.1f} % ({sure})"
 
 
+def _seed_wins(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> str:
+    """``"k of n seeds"`` on which ``a``'s SR is above ``b``'s (seeds matched by number)."""
+    by_seed = {r["seed"]: r["sr"] for r in b}
+    pairs = [(r["sr"], by_seed[r["seed"]]) for r in a if r["seed"] in by_seed]
+    return f"{sum(x > y for x, y in pairs)} of {len(pairs)} seeds"
+
+
 def reading(tasks: dict[str, list[str]], rows, ablations: dict[str, list[tuple[str, dict]]]) -> list[str]:
     """Bullets computed from the tables: orderings, margins, whether the intervals separate them."""
     bullets = []
@@ -146,10 +153,20 @@ def reading(tasks: dict[str, list[str]], rows, ablations: dict[str, list[tuple[s
                 said = f" (paper: {paper['cpf-rgr'][0]:.1f} vs {paper['transfer'][0]:.1f})" if len(paper) == 2 else ""
                 el = "shorter" if means[cpf]["el"] < means[transfer]["el"] else \
                     "longer" if means[cpf]["el"] > means[transfer]["el"] else "as long"
-                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[transfer])}{said}; CPF-RGR's episodes "
-                               f"are {el} ({means[cpf]['el']:.1f} vs {means[transfer]['el']:.1f} steps).")
+                wins = _seed_wins(rows[(task, cpf, scenario)], rows[(task, transfer, scenario)])
+                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[transfer])}{said}; CPF-RGR is ahead "
+                               f"on {wins}; its episodes are {el} ({means[cpf]['el']:.1f} vs "
+                               f"{means[transfer]['el']:.1f} steps).")
             if cpf in means and mlp in means:
-                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[mlp])}.")
+                wins = _seed_wins(rows[(task, cpf, scenario)], rows[(task, mlp, scenario)])
+                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[mlp])}; CPF-RGR is ahead on {wins}.")
+    for task, scenarios in tasks.items():
+        tests = [str(t) for t in generalization_scenarios(Scenario.parse(scenarios[0]))]
+        pairs = [(mean_row(rows[(task, cpf, t)])["sr"], mean_row(rows[(task, transfer, t)])["sr"]) for t in tests
+                 if rows.get((task, cpf, t)) and rows.get((task, transfer, t))]
+        if pairs:
+            bullets.append(f"{task} Table III: CPF-RGR's mean SR is above TRANSFER's on {sum(a > b for a, b in pairs)} "
+                           f"of {len(pairs)} test scenarios around {scenarios[0]}.")
     for task, items in ablations.items():
         full = dict(items).get("full CPF-RGR (stage-1 model of Table I)")
         if full is None:
