@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..stats import mean_ci
-from ..tables import _markdown
+from ..tables import _atomic_write, _markdown
 from .config import Point
 from .trial import finished_results
 
@@ -110,7 +110,7 @@ def write_tables(rows: Sequence[dict[str, Any]], out_dir: Path, title: str, note
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "results.md", "csv": out_dir / "results.csv", "json": out_dir / "results.json"}
     text = "\n\n".join([f"# {title}", *notes, markdown_table(rows)]) + "\n"
-    _replace(paths["markdown"], text)
+    _atomic_write(paths["markdown"], text)
     tmp = paths["csv"].with_name(f".results.csv.tmp-{os.getpid()}")
     with open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=FIELDS)
@@ -118,14 +118,8 @@ def write_tables(rows: Sequence[dict[str, Any]], out_dir: Path, title: str, note
         writer.writerows(rows)
     os.replace(tmp, paths["csv"])
     clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
-    _replace(paths["json"], json.dumps(clean, indent=2))
+    _atomic_write(paths["json"], json.dumps(clean, indent=2))
     return paths
-
-
-def _replace(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def curve_groups(points: Sequence[Point]) -> dict[str, dict[str, list[Path]]]:
