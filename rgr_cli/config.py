@@ -117,6 +117,9 @@ class TrainArgs:
 
     learning_rate: float = 1e-3
     """Adam learning rate."""
+    lr_schedule: Literal["constant", "linear"] = "constant"
+    """constant: --learning-rate throughout; linear: from --learning-rate down towards 0 over each curriculum stage
+    (the update that starts at fraction f of the stage's budget uses (1 - f) x --learning-rate)."""
     n_minibatches: int = 16
     """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
     n_epochs: int = 4
@@ -154,9 +157,10 @@ class TrainArgs:
     own extractor the value function stops competing with the policy for one representation (pilot runs: SR 27 % vs
     2 % on predator-prey and 31 % vs 2 % on defender-attacker at 0.3M env steps), at about 1.8x the compute of an
     update."""
-    critic_graph: bool = True
-    """cpf-rgr with its own value extractor: give that one the opponent graph too (--no-critic-graph: a
-    TRANSFER-sized value extractor, 1.3x faster per update but it learned as slowly as a shared one in a pilot)."""
+    critic: Literal["graph", "transfer", "mlp"] = "graph"
+    """cpf-rgr / transfer with their own value extractor: what that extractor is. graph: the policy's architecture
+    (own weights); transfer: without the opponent graph (cpf-rgr: a TRANSFER-sized critic); mlp: the MLP baseline's
+    nearest-first flat rows through one layer, a fraction of a graph extractor's compute per update."""
     opponent_summary: Literal["lstm", "mean"] = "lstm"
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
@@ -167,6 +171,9 @@ class TrainArgs:
     catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). None: the one
     that measured best for the task, individual for predator-prey and team for defender-attacker (docs/cli.md).
     SR and EL do not depend on it; evaluation tables report MR under the team reward."""
+
+    shaping_gamma: float | None = None
+    """Discount of the individual reward's potential-based shaping ``shaping_gamma * phi(s') - phi(s)`` (None: --gamma)."""
 
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always at the end of a stage)."""
@@ -216,7 +223,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
-    "reward", "share_extractor", "critic_graph", "opponent_summary",
+    "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
 )
 
 
@@ -233,6 +240,18 @@ def preset_defaults(name: str, base: TrainArgs | None = None) -> TrainArgs:
 def reward_of(args: TrainArgs) -> str:
     """The training reward mode of a run (``--reward``, else the task's default)."""
     return args.reward or TASK_REWARDS[args.task]
+
+
+def learning_rate_at(args: TrainArgs, stage_fraction: float) -> float:
+    """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of its stage's budget."""
+    if args.lr_schedule == "linear":
+        return args.learning_rate * (1.0 - stage_fraction)
+    return args.learning_rate
+
+
+def shaping_gamma_of(args: TrainArgs) -> float:
+    """The discount of the individual reward's shaping (``--shaping-gamma``, else the learner's ``--gamma``)."""
+    return args.gamma if args.shaping_gamma is None else args.shaping_gamma
 
 
 def stages_of(args: TrainArgs) -> list[Scenario]:
@@ -293,6 +312,8 @@ def validate_train(args: TrainArgs) -> None:
         _finite(name.replace("_", "-"), getattr(args, name))
     _require(args.learning_rate > 0, f"--learning-rate must be > 0, got {args.learning_rate}")
     _require(0.0 <= args.gamma <= 1.0, f"--gamma must be in [0, 1], got {args.gamma}")
+    _require(args.shaping_gamma is None or 0.0 <= args.shaping_gamma <= 1.0,
+             f"--shaping-gamma must be in [0, 1], got {args.shaping_gamma}")
     _require(0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}")
     _require(args.clip_range > 0, f"--clip-range must be > 0, got {args.clip_range}")
     _require(args.max_grad_norm > 0, f"--max-grad-norm must be > 0, got {args.max_grad_norm}")

@@ -39,11 +39,13 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     if args.method == "mlp":
         return dict(net_arch=[args.hidden_dim, args.hidden_dim], ally_slots=first_stage.n_agents - 1,
                     opponent_slots=first_stage.n_opponents)
+    own_critic = None if args.share_extractor else args.critic
     return dict(
         hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
         share_features_extractor=args.share_extractor,
-        critic_opponent_graph=None if args.share_extractor else args.method == "cpf-rgr" and args.critic_graph,
+        critic_opponent_graph=None if own_critic in (None, "mlp") else own_critic == "graph" and args.method == "cpf-rgr",
+        critic_features="mlp" if own_critic == "mlp" else "graph",
     )
 
 

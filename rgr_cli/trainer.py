@@ -18,10 +18,11 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import ConstantSchedule
 
 from . import runs
 from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
-from .config import METHOD_LABELS, Scenario, TrainArgs, reward_of, stages_of
+from .config import METHOD_LABELS, Scenario, TrainArgs, learning_rate_at, reward_of, shaping_gamma_of, stages_of
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
 from .model import build_model, make_env, resize_rollout, resolve_device
@@ -164,7 +165,7 @@ class Trainer:
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
         env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=args.gamma)
+                       gamma=shaping_gamma_of(args))
         if resuming:
             from sb3_rgr import RGRPPO
 
@@ -201,6 +202,7 @@ class Trainer:
             logger.record("curriculum/stage", s + 1)
             logger.record("curriculum/scenario", str(scenario), exclude="tensorboard")
             logger.record("time/updates", self.state.updates + 1)
+            model.lr_schedule = ConstantSchedule(learning_rate_at(args, (self.state.steps - start) / budget))
             t0 = time.monotonic()
             model.learn(n_steps * model.n_envs, callback=callback, reset_num_timesteps=False, log_interval=None)
             dt = time.monotonic() - t0

@@ -80,3 +80,33 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
             rows, mask = nearest_slots(observations[key], observations[mask_key], slots)
             parts.append(th.cat([rows, mask[..., None]], dim=-1).flatten(1))
         return th.cat(parts, dim=-1), None
+
+
+class EntityMLPCriticExtractor(EntityMLPExtractor):
+    """A value function's extractor for :class:`~sb3_rgr.policies.RGRPolicy`: the MLP baseline's flat
+    nearest-first vector through one ``Linear + tanh`` layer of ``features_dim`` units, so it plugs into the
+    critic branch of SB3's ``mlp_extractor``, which expects the policy extractor's width.
+
+    Only the value function reads it, and only during training (on the training scenario's sizes), so the
+    fixed slot counts cost the policy none of its size-agnosticism; it is a fraction of a graph extractor's
+    compute per update.
+
+    :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
+    :param features_dim: output width (the policy extractor's)
+    :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
+    :param opponent_slots: opponent slots (``None``: the space's ``M``)
+    """
+
+    def __init__(self, observation_space: spaces.Dict, features_dim: int, ally_slots: int | None = None,
+                 opponent_slots: int | None = None):
+        super().__init__(observation_space, ally_slots=ally_slots, opponent_slots=opponent_slots)
+        flat_dim = self._features_dim
+        self._features_dim = features_dim
+        self.linear = th.nn.Linear(flat_dim, features_dim)
+
+    def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, None]:
+        """
+        :param observations: the layout's keys with ``R`` rows
+        :return: ``(R, features_dim)`` and no opponent predictions
+        """
+        return th.tanh(self.linear(super().forward_with_predictions(observations)[0])), None

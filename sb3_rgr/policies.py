@@ -17,8 +17,9 @@ from torch import nn
 from sb3_rgr import layout
 from sb3_rgr.distributions import FastCategoricalDistribution
 from sb3_rgr.extractor import RGRExtractor
-from sb3_rgr.flat import EntityMLPExtractor
+from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 
+CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order",
                   "opponent_summary")
 
@@ -203,6 +204,9 @@ class RGRPolicy(TeamPolicy):
         lstm_order: str = "nearest",
         opponent_summary: str = "lstm",
         critic_opponent_graph: bool | None = None,
+        critic_features: str = "graph",
+        critic_ally_slots: int | None = None,
+        critic_opponent_slots: int | None = None,
         features_extractor_class: type[RGRExtractor] = RGRExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         share_features_extractor: bool = True,
@@ -227,6 +231,19 @@ class RGRPolicy(TeamPolicy):
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:
             raise ValueError("critic_opponent_graph differs from opponent_graph: needs share_features_extractor=False")
+        if critic_features not in CRITIC_FEATURES:
+            raise ValueError(f"unknown critic_features {critic_features!r}; choose one of {CRITIC_FEATURES}")
+        if critic_features != "graph" and share_features_extractor:
+            raise ValueError(f"critic_features={critic_features!r} needs share_features_extractor=False")
+        self.critic_features = critic_features
+        self.critic_slots: dict[str, int] = {}
+        if critic_features == "mlp":
+            # Fixed here and saved, like the MLP baseline's, so a model moved to another team size keeps them.
+            n_agents, n_opponents = layout.check_space(observation_space)
+            self.critic_slots = dict(
+                critic_ally_slots=n_agents - 1 if critic_ally_slots is None else critic_ally_slots,
+                critic_opponent_slots=n_opponents if critic_opponent_slots is None else critic_opponent_slots,
+            )
         if net_arch is None:
             net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
         super().__init__(
@@ -249,8 +266,16 @@ class RGRPolicy(TeamPolicy):
         """Whether the extractor reasons about opponents and predicts them (CPF-RGR)."""
         return self.extractor_sizes["opponent_graph"]
 
+    def size_kwargs(self) -> dict[str, Any]:
+        return dict(self.critic_slots)
+
     def _build(self, lr_schedule: Schedule) -> None:
-        if self.critic_opponent_graph != self.opponent_graph:
+        if self.critic_features == "mlp":
+            self.vf_features_extractor = EntityMLPCriticExtractor(
+                self.observation_space, self.features_dim, ally_slots=self.critic_slots["critic_ally_slots"],
+                opponent_slots=self.critic_slots["critic_opponent_slots"],
+            )
+        elif self.critic_opponent_graph != self.opponent_graph:
             # Replaced before SB3's _build, which initialises the modules and builds the optimizer over them.
             kwargs = {**self.features_extractor_kwargs, "opponent_graph": self.critic_opponent_graph}
             self.vf_features_extractor = self.features_extractor_class(self.observation_space, **kwargs)
@@ -264,7 +289,7 @@ class RGRPolicy(TeamPolicy):
         data = super()._get_constructor_parameters()
         extra = {k: v for k, v in self.features_extractor_kwargs.items() if k not in EXTRACTOR_KEYS}
         data.update(self.extractor_sizes, critic_opponent_graph=self.critic_opponent_graph,
-                    features_extractor_kwargs=extra)
+                    critic_features=self.critic_features, features_extractor_kwargs=extra, **self.critic_slots)
         return data
 
 

@@ -160,6 +160,16 @@ def test_individual_reward_on_a_hand_made_state():
     np.testing.assert_allclose(out["reward"][0], expected, atol=1e-5)
 
 
+def test_individual_reward_with_undiscounted_shaping():
+    task = _pp(reward="individual", shaping_gamma=1.0)
+    _place(task, [[0.0, 0.0], [1.0, 1.0]], [[0.1, 0.0], [1.5, 1.0]])
+    out = task.step(NOOP)
+    far = np.hypot(1.5, 1.0)
+    # phi(s') - phi(s): a predator that stays put earns nothing for its distance (predator 1: 0)
+    expected = [-10 * far + 10 * 0.1 + 1.0, 0.0]
+    np.testing.assert_allclose(out["reward"][0], expected, atol=1e-5)
+
+
 def test_individual_reward_splits_a_shared_capture_and_pays_the_success():
     task = _pp(reward="individual")
     _place(task, [[0.0, 0.0], [0.2, 0.0]], [[0.1, 0.0], [-0.05, 0.05]])
@@ -228,6 +238,45 @@ def test_transfer_sized_critic_for_cpf_rgr(tmp_path):
     assert th.equal(*(m.policy.predict_values(m.policy.obs_to_tensor(obs)[0]) for m in (model, loaded)))
     with pytest.raises(ValueError, match="needs share_features_extractor=False"):
         RGRPPO("RGRPolicy", venv, policy_kwargs=dict(critic_opponent_graph=False))
+
+
+def test_mlp_critic_for_cpf_rgr(tmp_path):
+    from sb3_rgr.flat import EntityMLPCriticExtractor
+
+    venv = envs.make_vec_env("predator-prey", 4, 3, 2, seed=0)
+    kwargs = dict(share_features_extractor=False, critic_features="mlp", hidden_dim=16)
+    model = RGRPPO("RGRPolicy", venv, n_steps=8, batch_size=12, n_epochs=1, seed=0, policy_kwargs=kwargs)
+    policy = model.policy
+    assert isinstance(policy.vf_features_extractor, EntityMLPCriticExtractor)
+    assert policy.vf_features_extractor.features_dim == policy.pi_features_extractor.features_dim == 32
+    assert model.policy_kwargs["critic_ally_slots"] == 2 and model.policy_kwargs["critic_opponent_slots"] == 2
+    in_optimizer = {id(p) for group in policy.optimizer.param_groups for p in group["params"]}
+    assert all(id(p) in in_optimizer for p in policy.parameters())
+    before = [p.detach().clone() for p in policy.vf_features_extractor.parameters()]
+    model.learn(64)
+    assert model.logger.name_to_value["train/pred_loss"] > 0  # the policy's graph extractor still predicts
+    assert any(not th.equal(a, b) for a, b in zip(before, policy.vf_features_extractor.parameters()))
+    model.save(tmp_path / "m.zip")
+    loaded = RGRPPO.load(tmp_path / "m.zip", env=venv)
+    obs = venv.reset()
+    assert th.equal(*(m.policy.predict_values(m.policy.obs_to_tensor(obs)[0]) for m in (model, loaded)))
+    # On another team size the critic keeps the training scenario's slots (its weights fix its input width).
+    bigger = envs.make_vec_env("predator-prey", 2, 5, 4, seed=1)
+    moved = RGRPPO.load_for_env(tmp_path / "m.zip", bigger, n_steps=4, batch_size=10)
+    assert moved.policy.vf_features_extractor.opponent_slots == 2
+    assert moved.policy.predict_values(moved.policy.obs_to_tensor(bigger.reset())[0]).shape == (10, 1)
+    with pytest.raises(ValueError, match="needs share_features_extractor=False"):
+        RGRPPO("RGRPolicy", venv, policy_kwargs=dict(critic_features="mlp"))
+    with pytest.raises(ValueError, match="unknown critic_features"):
+        RGRPPO("RGRPolicy", venv, policy_kwargs=dict(share_features_extractor=False, critic_features="gnn"))
+
+
+def test_linear_learning_rate_schedule():
+    from rgr_cli.config import TrainArgs, learning_rate_at
+
+    assert learning_rate_at(TrainArgs(learning_rate=0.002), 0.75) == 0.002
+    linear = TrainArgs(learning_rate=0.002, lr_schedule="linear")
+    assert learning_rate_at(linear, 0.0) == 0.002 and abs(learning_rate_at(linear, 0.75) - 0.0005) < 1e-12
 
 
 def test_train_reward_default_follows_the_task():

@@ -66,6 +66,8 @@ def test_help_lists_every_option():
     (["--curriculum", "5v2,big"], "write it as AGENTSvOPPONENTS"),
     (["--method", "gnn"], "invalid choice 'gnn' for argument '--method'"),
     (["--reward", "shared"], "invalid choice 'shared' for argument '--reward'"),
+    (["--shaping-gamma", "1.5"], "--shaping-gamma must be in [0, 1], got 1.5"),
+    (["--critic", "gnn"], "invalid choice 'gnn' for argument '--critic'"),
 ])
 def test_bad_values_exit_with_one_line(args, reason):
     result = train(*args)
@@ -73,6 +75,19 @@ def test_bad_values_exit_with_one_line(args, reason):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and reason in lines[0], result.stderr
     assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_linear_lr_schedule_and_mlp_critic_through_train_py(tmp_path):
+    from sb3_rgr import RGRPPO
+
+    run = tmp_path / "run"
+    result = train(*TINY, "--total-timesteps", "96", "--lr-schedule", "linear", "--learning-rate", "0.003",
+                   "--critic", "mlp", "--run-dir", str(run))
+    assert result.returncode == 0, result.stderr
+    model = RGRPPO.load(run / "model.zip", device="cpu")
+    # Three updates of 32 env steps: the last one started at 2/3 of the stage, so it ran at 1/3 of the rate.
+    assert abs(model.policy.optimizer.param_groups[0]["lr"] - 0.001) < 1e-9
+    assert model.policy.critic_features == "mlp"
 
 
 def test_import_does_not_pull_in_wandb():
