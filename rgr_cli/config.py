@@ -173,7 +173,8 @@ class TrainArgs:
     SR and EL do not depend on it; evaluation tables report MR under the team reward."""
 
     shaping_gamma: float | None = None
-    """Discount of the individual reward's potential-based shaping ``shaping_gamma * phi(s') - phi(s)`` (None: --gamma)."""
+    """Discount of the individual reward's potential-based shaping ``shaping_gamma * phi(s') - phi(s)``
+    (None: --gamma)."""
 
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always at the end of a stage)."""

@@ -40,11 +40,12 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
         return dict(net_arch=[args.hidden_dim, args.hidden_dim], ally_slots=first_stage.n_agents - 1,
                     opponent_slots=first_stage.n_opponents)
     own_critic = None if args.share_extractor else args.critic
+    graph_critic = own_critic in ("graph", "transfer")
     return dict(
         hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
         share_features_extractor=args.share_extractor,
-        critic_opponent_graph=None if own_critic in (None, "mlp") else own_critic == "graph" and args.method == "cpf-rgr",
+        critic_opponent_graph=(own_critic == "graph" and args.method == "cpf-rgr") if graph_critic else None,
         critic_features="mlp" if own_critic == "mlp" else "graph",
     )
 
