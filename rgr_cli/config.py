@@ -66,7 +66,7 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR, TRANSFER or the MLP baseline on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps (about 30 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (under 30 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
@@ -85,7 +85,7 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 1_600_000
+    total_timesteps: int | None = 2_000_000
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
@@ -155,12 +155,12 @@ class TrainArgs:
     share_extractor: bool = False
     """One features extractor for the policy and the value function (cpf-rgr / transfer). Off by default: with its
     own extractor the value function stops competing with the policy for one representation (pilot runs: SR 27 % vs
-    2 % on predator-prey and 31 % vs 2 % on defender-attacker at 0.3M env steps), at about 1.8x the compute of an
-    update."""
-    critic: Literal["graph", "transfer", "mlp"] = "graph"
+    2 % on predator-prey and 31 % vs 2 % on defender-attacker at 0.3M env steps); see --critic."""
+    critic: Literal["graph", "transfer", "mlp"] = "mlp"
     """cpf-rgr / transfer with their own value extractor: what that extractor is. graph: the policy's architecture
     (own weights); transfer: without the opponent graph (cpf-rgr: a TRANSFER-sized critic); mlp: the MLP baseline's
-    nearest-first flat rows through one layer, a fraction of a graph extractor's compute per update."""
+    nearest-first flat rows through one layer (the default: it learned faster per sample than a graph critic in
+    3-seed pilots, at 0.6x its compute per update; docs/cli.md)."""
     opponent_summary: Literal["lstm", "mean"] = "lstm"
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
