@@ -49,8 +49,12 @@ def load_config(run_dir: Path) -> tuple[TrainArgs, str]:
     path = run_dir / CONFIG
     try:
         payload = json.loads(path.read_text())
+        saved = dict(payload["args"])
+        if "critic" not in saved:
+            # Folders written before --critic existed trained a graph value extractor (--no-critic-graph: TRANSFER's).
+            saved["critic"] = "graph" if saved.get("critic_graph", True) else "transfer"
         known = {f.name for f in dataclasses.fields(TrainArgs)}
-        args = TrainArgs(**{k: v for k, v in payload["args"].items() if k in known})
+        args = TrainArgs(**{k: v for k, v in saved.items() if k in known})
     except FileNotFoundError:
         raise CLIError(f"{run_dir} is not a run folder of train.py (no {CONFIG})") from None
     except (ValueError, KeyError, TypeError) as exc:

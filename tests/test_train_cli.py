@@ -267,3 +267,15 @@ def test_resume_keeps_the_saved_run_and_refuses_structural_changes(tmp_path):
     assert (args.task, args.agents, args.checkpoint_every) == ("defender-attacker", 3, 3)
     with pytest.raises(CLIError, match="--agents cannot change on --resume"):
         parse_train(["--run-dir", str(tmp_path), "--resume", "--agents", "4"])
+
+
+def test_run_folders_from_before_the_critic_option_load_with_their_critic(tmp_path):
+    from rgr_cli import runs
+
+    for saved, expected in (({"critic_graph": True}, "graph"), ({"critic_graph": False}, "transfer"), ({}, "graph"),
+                            ({"critic": "mlp"}, "mlp")):
+        run = tmp_path / str(len(saved)) / expected
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"run_name": "r", "args": {"seed": 3, **saved}}))
+        args, _ = runs.load_config(run)
+        assert (args.critic, args.seed) == (expected, 3)
