@@ -34,15 +34,18 @@ POLICIES = {"cpf-rgr": "RGRPolicy", "transfer": "RGRPolicy", "mlp": "EntityMLPPo
 
 
 def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
-    """The size-independent architecture of the method (what ``load_into`` needs to match); the MLP's slot
-    counts come from the first stage."""
+    """The size-independent architecture of the method (what ``load_into`` needs to match); the slot counts of
+    the MLP, and of an MLP value extractor, come from the first stage."""
     if args.method == "mlp":
         return dict(net_arch=[args.hidden_dim, args.hidden_dim], ally_slots=first_stage.n_agents - 1,
                     opponent_slots=first_stage.n_opponents)
     own_critic = None if args.share_extractor else args.critic
     graph_critic = own_critic in ("graph", "transfer")
+    critic_slots = {}
+    if own_critic == "mlp":
+        critic_slots = dict(critic_ally_slots=first_stage.n_agents - 1, critic_opponent_slots=first_stage.n_opponents)
     return dict(
-        hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
+        **critic_slots, hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
         share_features_extractor=args.share_extractor,
         critic_opponent_graph=(own_critic == "graph" and args.method == "cpf-rgr") if graph_critic else None,

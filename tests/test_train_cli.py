@@ -109,7 +109,7 @@ def test_curriculum_stage_two_starts_from_stage_one_weights(tmp_path):
     from rgr_cli.config import Scenario
     from rgr_cli.model import build_model, make_env
 
-    args = TrainArgs(n_envs=4, n_steps=8, hidden_dim=16, n_hops=1, n_minibatches=2)
+    args = TrainArgs(curriculum="2v1,3v2", n_envs=4, n_steps=8, hidden_dim=16, n_hops=1, n_minibatches=2)
     fresh = build_model(args, make_env("predator-prey", Scenario(3, 2), 4, 0, 20), Scenario(3, 2), 1003,
                         "cpu").policy.state_dict()
     # Four updates of lr 1e-4 Adam move no weight by more than ~2e-3; a fresh init differs by far more.
