@@ -66,7 +66,7 @@ def parse_scenarios(text: str) -> list[Scenario]:
 class TrainArgs:
     """Train CPF-RGR, TRANSFER or the MLP baseline on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (under 30 minutes of one CPU
+    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 30 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum. Budgets count environment steps (one step of one game).
     """
