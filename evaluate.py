@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.torch_threads:
         th.set_num_threads(args.torch_threads)
 
+    import dataclasses
     from pathlib import Path
 
     from rgr_cli import runs
@@ -43,8 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     labels = [p.label for p in policies]
     for i, p in enumerate(policies):
         if labels.count(p.label) > 1:
-            policies[i] = runs.PolicyRef(f"{p.label} ({Path(args.runs[i]).name})", p.method, p.model_path, p.task,
-                                         p.trained_on, p.max_cycles, p.run_dir)
+            policies[i] = dataclasses.replace(p, label=f"{p.label} ({Path(args.runs[i]).name})")
     trained = policies[0].trained_on if policies else Scenario(*DEFAULT_SIZES[task])
     base = Scenario(args.agents or trained.n_agents, args.opponents or trained.n_opponents)
     scenarios = parse_scenarios(args.scenarios) or (generalization_scenarios(base) if args.generalize else [base])
@@ -76,8 +76,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
 
     if args.render:
+        clocks = {p.clock for p in policies}
+        if len(clocks) > 1:
+            raise CLIError("some of the policies were trained with --clock and some without; render them separately")
+        clock = clocks.pop() if clocks else False
+
         def env_for_gif():
-            return make_env(task, scenarios[0], 1, args.seed, max_cycles)
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles, clock=clock)
 
         teams = [(p.label, model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
                  for p in policies]

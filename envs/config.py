@@ -21,7 +21,12 @@ class TaskConfig:
     n_opponents: int
     """Number of scripted opponents at the start of an episode."""
     max_cycles: int = 50
-    """Episode limit in steps; reaching it is a truncation."""
+    """Episode limit in steps; reaching it is a truncation (a termination with ``clock``)."""
+    clock: bool = False
+    """Time-aware episodes: the self row gains a last column, the fraction of the episode left
+    ``1 - t / max_cycles``, and reaching ``max_cycles`` terminates the episode (neither success nor failure). With
+    the time in the state the limit is part of the task, so a learner must not bootstrap through it; without the
+    clock it must (the limit is then a truncation, the SB3 convention)."""
     arena_half_size: float = 2.0
     """The arena is the walled box ``[-a, a]^2``."""
     dt: float = 0.1
@@ -64,6 +69,10 @@ class TaskConfig:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.type == "str":
+                continue
+            if f.type == "bool":
+                if not isinstance(value, bool):
+                    raise ValueError(f"{f.name} must be True or False, got {value!r}")
                 continue
             if f.type == "int":
                 if isinstance(value, bool) or not isinstance(value, int):

@@ -103,7 +103,12 @@ class BatchedTask:
         success = (n_alive == 0) & ~failure
         self.t += 1
         terminated = success | failure
-        truncated = (self.t >= cfg.max_cycles) & ~terminated
+        timeout = (self.t >= cfg.max_cycles) & ~terminated
+        if cfg.clock:
+            terminated = terminated | timeout
+            truncated = np.zeros_like(timeout)
+        else:
+            truncated = timeout
 
         outcome = cfg.success_reward * success - self._failure_penalty() * failure  # (E,)
         if individual:
@@ -162,6 +167,9 @@ class BatchedTask:
         allies = layout.entity_rows(allies[:, :2], allies[:, 2:], extras=ally_extras)
         opponents = layout.entity_rows(opponents[:, :2], opponents[:, 2:], mask.reshape(-1), opp_extras)
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
+        if self.config.clock:
+            left = 1.0 - self.t[envs].astype(f32) / f32(self.config.max_cycles)
+            own = np.concatenate([own, np.repeat(left, N)[:, None]], axis=1)
         return {
             layout.SELF: own,
             layout.ALLIES: allies.reshape(E * N, N - 1, self.entity_dim),
@@ -170,6 +178,11 @@ class BatchedTask:
             layout.OPPONENTS_MASK: mask,
             layout.TEAM: np.repeat(team, N, axis=0),
         }
+
+    @property
+    def self_dim(self) -> int:
+        """Columns of the self row: position, velocity and, with ``clock``, the fraction of the episode left."""
+        return 4 + int(self.config.clock)
 
     @property
     def entity_dim(self) -> int:

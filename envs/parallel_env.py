@@ -36,7 +36,9 @@ class AdversarialParallelEnv(ParallelEnv):
         n = self.config.n_agents
         self.possible_agents = [f"{spec.agent_prefix}_{i}" for i in range(n)]
         self.agents: list[str] = []
-        self._observation_space = layout.make_space(n, self.config.n_opponents, entity_dim=self._task.entity_dim)
+        self._observation_space = layout.make_space(
+            n, self.config.n_opponents, self_dim=self._task.self_dim, entity_dim=self._task.entity_dim
+        )
         self._action_space = spaces.Discrete(N_ACTIONS)
 
     @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo expects

@@ -40,7 +40,9 @@ class NativeVecEnv(VecEnv):
         self.config = make_config(task, **options)
         self.task = spec.task_cls(self.config, n_envs)
         self.n_envs, self.n_agents = self.task.n_envs, self.config.n_agents
-        obs_space = layout.make_space(self.n_agents, self.config.n_opponents, entity_dim=self.task.entity_dim)
+        obs_space = layout.make_space(
+            self.n_agents, self.config.n_opponents, self_dim=self.task.self_dim, entity_dim=self.task.entity_dim
+        )
         self.render_mode = render_mode
         super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))
         self._actions: np.ndarray | None = None

@@ -166,6 +166,10 @@ class TrainArgs:
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
     max_cycles: int = 50
     """Episode limit in steps."""
+    clock: bool = False
+    """Time-aware episodes: every agent's self row carries the fraction of the episode left, and the limit ends an
+    episode as a termination (PPO does not bootstrap through it). Without it the agents cannot tell a capture at step
+    45 from one at step 55, which counts as a failure."""
     reward: Reward | None = None
     """Training reward: individual (per-agent credit: own potential-based distance shaping, capture credit to the
     catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). None: the one
@@ -224,7 +228,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
-    "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
+    "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
 )
 
 

@@ -83,6 +83,8 @@ class PolicyRef:
     trained_on: Scenario
     max_cycles: int
     run_dir: Path | None
+    clock: bool = False
+    """Whether it was trained on time-aware episodes (``--clock``): its observations carry the time left."""
 
 
 def _method_of(path: Path, override: str) -> str:
@@ -191,7 +193,7 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
             raise CLIError(f"{path} was trained on {args.task}, not {task}")
         model, trained_on = _run_model(path, args)
         found = _method_of(model, method)
-        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path)
+        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path, args.clock)
     if not path.is_file():
         raise CLIError(f"no such run folder or model file: {target}")
     try:
@@ -206,6 +208,7 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
     if state is not None:
         run_task, trained_on = state["task"], Scenario.parse(state["scenario"])
         max_cycles = int(state.get("args", {}).get("max_cycles", 50))
+        clock = bool(state.get("args", {}).get("clock", False))
         if task not in ("auto", run_task):
             raise CLIError(f"{path} was trained on {run_task}, not {task}")
     else:
@@ -216,4 +219,6 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         from sb3_rgr import layout
 
         trained_on = Scenario(*layout.check_space(space))
-    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None)
+        # The tasks' self row is (position, velocity), plus the time left on time-aware episodes.
+        clock = space[layout.SELF].shape[0] == 5
+    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None, clock)

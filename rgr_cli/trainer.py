@@ -165,7 +165,7 @@ class Trainer:
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
         env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=shaping_gamma_of(args))
+                       gamma=shaping_gamma_of(args), clock=args.clock)
         if resuming:
             from sb3_rgr import RGRPPO
 
@@ -270,7 +270,7 @@ class Trainer:
         path = self.run_dir / runs.MEDIA / f"update{self.state.updates:07d}_{scenario}.gif"
         note = f"update {self.state.updates} · {self.state.steps:,} env steps"
         record_episode_gif(
-            lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles),
+            lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles, clock=args.clock),
             [(METHOD_LABELS[args.method], model_policy(model))], path, note=note,
         )
         self.tracker.log_gif(path, self.state.steps, caption=f"{METHOD_LABELS[args.method]} {scenario}, {note}")
