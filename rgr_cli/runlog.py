@@ -21,6 +21,8 @@ CSV_COLUMNS = (
     "env_steps", "curriculum/stage", "curriculum/scenario", "time/updates",
     "rollout/success_rate", "rollout/ep_rew_mean", "rollout/ep_len_mean", "rollout/intrinsic_reward",
     "train/pred_loss", "train/loss", "train/value_loss", "train/entropy_loss", "time/env_steps_per_s",
+    # PPO's health: how far each update moves the policy and how much of the return the value function explains.
+    "train/policy_gradient_loss", "train/approx_kl", "train/clip_fraction", "train/explained_variance",
 )
 # Keys SB3 computes per ``learn()`` call; train.py calls ``learn`` once per update, so they would be wrong.
 _PER_LEARN_KEYS = {"time/iterations", "time/time_elapsed", "time/total_timesteps"}

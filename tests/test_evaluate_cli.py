@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -34,6 +35,7 @@ def runs(tmp_path_factory):
         "pp-mlp": ["--task", "predator-prey", "--method", "mlp", "--agents", "3", "--opponents", "2", "--reward",
                    "team"],
         "da-cpf": ["--task", "defender-attacker", "--method", "cpf-rgr", "--backend", "supersuit"],
+        "pp-clock": ["--task", "predator-prey", "--method", "cpf-rgr", "--agents", "3", "--opponents", "2", "--clock"],
     }
     for name, args in made.items():
         _run("train.py", *args, *TINY, "--run-dir", str(root / name))
@@ -55,6 +57,32 @@ def test_round_trip_predator_prey_table_one(runs, tmp_path):
     assert "| N^a=3, N^o=2 | CPF-RGR" in table and "Success Rate % (SR) [95% CI]" in table
     assert table.strip() in result.stdout
     assert (tmp_path / "results.csv").read_text().count("\n") == 4
+
+
+def test_clock_policies_get_time_aware_envs_beside_others(runs, tmp_path):
+    """A --clock policy is evaluated on episodes with the time-left column (from its run folder, its model file
+    or a bare SB3 archive), in one table with a policy trained without it; a GIF of both is refused."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from rgr_cli import runs as run_folders
+
+    data, _, _ = load_from_zip_file(runs / "pp-clock" / "model.zip", device="cpu")
+    assert data["observation_space"]["self"].shape == (5,)
+    assert run_folders.resolve_policy(str(runs / "pp-clock")).clock
+    assert not run_folders.resolve_policy(str(runs / "pp-cpf")).clock
+    bare = tmp_path / "bare.zip"
+    with zipfile.ZipFile(runs / "pp-clock" / "model.zip") as src, zipfile.ZipFile(bare, "w") as dst:
+        for item in src.infolist():
+            if item.filename != "rgr_trainer.json":
+                dst.writestr(item, src.read(item))
+    assert run_folders.resolve_policy(str(bare), task="predator-prey").clock
+    _run("evaluate.py", str(runs / "pp-clock"), str(runs / "pp-cpf" / "model.zip"), "--episodes", "5", "--n-envs",
+         "2", "--generalize", "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "generalization.json")
+    assert {r["policy"] for r in rows} >= {"CPF-RGR (pp-clock)", "CPF-RGR (model.zip)"}
+    refused = _run("evaluate.py", str(runs / "pp-clock"), str(runs / "pp-cpf"), "--episodes", "0", "--render",
+                   str(tmp_path / "x.gif"), check=False)
+    assert refused.returncode != 0 and "--clock" in refused.stderr
 
 
 def test_round_trip_defender_attacker_on_another_team_size(runs, tmp_path):

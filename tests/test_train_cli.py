@@ -88,6 +88,11 @@ def test_linear_lr_schedule_and_mlp_critic_through_train_py(tmp_path):
     # Three updates of 32 env steps: the last one started at 2/3 of the stage, so it ran at 1/3 of the rate.
     assert abs(model.policy.optimizer.param_groups[0]["lr"] - 0.001) < 1e-9
     assert model.policy.critic_features == "mlp"
+    from rgr_cli.runlog import read_progress_csv
+
+    columns = read_progress_csv(run / "progress.csv")
+    for key in ("train/approx_kl", "train/clip_fraction", "train/explained_variance", "train/policy_gradient_loss"):
+        assert len(columns[key]) == 3 and all(v == v for v in columns[key]), key
 
 
 def test_import_does_not_pull_in_wandb():
