@@ -112,7 +112,9 @@ class BatchedTask:
 
         outcome = cfg.success_reward * success - self._failure_penalty() * failure  # (E,)
         if individual:
-            phi_after = np.where(terminated[:, None], 0.0, self._potential(dist, self.alive))
+            # The potential ends at 0 when the task ends (success or failure, not a clock's timeout): an agent far
+            # from the prey when time runs out keeps its shortfall instead of being paid 10 x distance for it.
+            phi_after = np.where((success | failure)[:, None], 0.0, self._potential(dist, self.alive))
             # Each removed opponent's credit goes to the agents touching it, split evenly.
             credit = (touching / np.maximum(touching.sum(axis=1, keepdims=True), 1)).sum(axis=2)  # (E, N)
             reward = (
