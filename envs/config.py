@@ -53,9 +53,9 @@ class TaskConfig:
     """``"team"``: every agent gets the team reward (captures, success, failure, minus ``distance_coef`` times the
     mean over alive opponents of the distance to the nearest agent). ``"individual"``: per-agent credit, each
     agent's own potential-based shaping ``gamma * phi(s') - phi(s)`` with ``phi = -potential_coef`` times its
-    distance to its nearest alive opponent (0 once none is alive or the episode terminated), ``capture_reward`` to
-    the agent that removed an opponent (split between several touching it in the same step), and the team's
-    ``success_reward`` / ``-failure_penalty`` to every agent."""
+    distance to its nearest alive opponent (0 once none is alive or the task ended in success or failure; a
+    clock's timeout keeps it), ``capture_reward`` to the agent that removed an opponent (split between several
+    touching it in the same step), and the team's ``success_reward`` / ``-failure_penalty`` to every agent."""
     distance_coef: float = 0.1
     """Team shaping: minus this times the mean, over alive opponents, of the distance to the nearest agent."""
     potential_coef: float = 10.0

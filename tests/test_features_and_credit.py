@@ -192,7 +192,8 @@ def test_individual_reward_at_a_clock_timeout_keeps_the_last_potential():
     _place(task, [[0.0, 0.0], [1.0, 1.0]], [[0.5, 0.0], [1.5, 1.0]])
     out = task.step(NOOP)
     assert out["terminated"][0] and not out["truncated"][0] and not out["success"][0]
-    # standing still 0.5 from its prey: (gamma - 1) * phi = 0.01 * 10 * 0.5 each, not the 10 * 0.5 of a zero end potential
+    # standing still 0.5 from its prey: (gamma - 1) * phi = 0.01 * 10 * 0.5 each, not the 10 * 0.5 that a zero
+    # end potential would pay
     np.testing.assert_allclose(out["reward"][0], [0.05, 0.05], atol=1e-5)
     assert task.observe()[layout.SELF][:, 4].tolist() == [0.0, 0.0]
 
