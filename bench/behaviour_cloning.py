@@ -12,6 +12,7 @@ that cannot clone has a representation problem.
 from __future__ import annotations
 
 import argparse
+import ast
 import sys
 import time
 from pathlib import Path
@@ -74,8 +75,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="recorded VecEnv steps of 64 games")
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=200, help="test episodes of every cloned policy")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="train.py options of the cloned models, as TrainArgs fields (e.g. hidden_dim=128)")
     args = parser.parse_args()
     th.set_num_threads(1)
+    overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.set)}
     scenario = Scenario.parse(args.scenario) if args.scenario else Scenario(*DEFAULT_SIZES[args.task])
     obs, actions = record(args.task, scenario, 64, args.steps, seed=0)
     held_obs, held_actions = record(args.task, scenario, 64, 20, seed=5000)
@@ -86,7 +90,7 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for method in args.methods:
         env = envs.make_vec_env(args.task, 4, scenario.n_agents, scenario.n_opponents, seed=0)
-        model = build_model(TrainArgs(task=args.task, method=method), env, scenario, 0, "cpu")
+        model = build_model(TrainArgs(task=args.task, method=method, **overrides), env, scenario, 0, "cpu")
         start = time.perf_counter()
         clone(model, obs, actions, scenario.n_agents, args.epochs, teams_per_batch=256)
         seconds = time.perf_counter() - start

@@ -164,6 +164,9 @@ class TrainArgs:
     opponent_summary: Literal["lstm", "mean"] = "lstm"
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
+    relation_residual: bool = False
+    """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
+    LSTM and the predictor see every opponent's own state from the first update."""
     max_cycles: int = 50
     """Episode limit in steps."""
     clock: bool = False
@@ -229,6 +232,7 @@ STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
+    "relation_residual",
 )
 
 

@@ -49,6 +49,7 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     return dict(
         **critic_slots, hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
+        relation_residual=args.relation_residual,
         share_features_extractor=args.share_extractor,
         critic_opponent_graph=(own_critic == "graph" and args.method == "cpf-rgr") if graph_critic else None,
         critic_features="mlp" if own_critic == "mlp" else "graph",

@@ -80,6 +80,8 @@ class RGRExtractor(BaseFeaturesExtractor):
         default; the model is then invariant to the slot order of the opponents) or slot ``"index"``
     :param opponent_summary: how ``H_opp`` becomes ``h^r``: the paper's ``"lstm"``, or ``"mean"`` (a projected
         mean over the alive opponents, :class:`~sb3_rgr.modules.OpponentMean`; an ablation)
+    :param relation_residual: the opponent relation graph adds each opponent's own encoding back to its message
+        (:class:`~sb3_rgr.modules.OpponentGraphReasoning`)
     """
 
     def __init__(
@@ -93,6 +95,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         opponent_graph: bool = True,
         lstm_order: str = "nearest",
         opponent_summary: str = "lstm",
+        relation_residual: bool = False,
     ):
         layout.check_space(observation_space)
         if lstm_order not in LSTM_ORDERS:
@@ -111,7 +114,7 @@ class RGRExtractor(BaseFeaturesExtractor):
 
         self.agent_graph = AgentGraphReasoning(self_dim, entity_dim, hidden_dim)
         if opponent_graph:
-            self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim)
+            self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim, residual=relation_residual)
             self.predictor = StatePredictor(hidden_dim)
             self.lstm_dim = max(hidden_dim // 2, 1) if lstm_dim is None else lstm_dim
             summary = OpponentLSTM if opponent_summary == "lstm" else OpponentMean

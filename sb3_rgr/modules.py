@@ -108,13 +108,20 @@ class OpponentGraphReasoning(nn.Module):
     ``h_opp,j = ReLU(sum_k a_jk W z_k)``. Rows of dead opponents are computed but are masked
     everywhere downstream.
 
+    With ``residual=True`` the opponent's own encoding is added back,
+    ``h_opp,j = ReLU(sum_k a_jk W z_k + U z_j)``: a softmax over ``N + M`` sources that starts near uniform makes
+    every ``h_opp,j`` nearly the same mean at first, so what tells opponent ``j`` apart (its own state, which the
+    LSTM and the predictor need) would otherwise reach them only once the self-loop's weight has been learned.
+
     :param entity_dim: ``F_e``
     :param hidden_dim: ``d``
     :param negative_slope: slope of the LeakyReLU (GAT's 0.2)
+    :param residual: add ``U z_j``
     """
 
-    def __init__(self, entity_dim: int, hidden_dim: int, negative_slope: float = 0.2):
+    def __init__(self, entity_dim: int, hidden_dim: int, negative_slope: float = 0.2, residual: bool = False):
         super().__init__()
+        self.residual = nn.Linear(hidden_dim, hidden_dim, bias=False) if residual else None
         self.agent_encoder = mlp(entity_dim, hidden_dim)
         self.opponent_encoder = mlp(entity_dim, hidden_dim)
         self.message = nn.Linear(hidden_dim, hidden_dim, bias=False)
@@ -155,6 +162,7 @@ class OpponentGraphReasoning(nn.Module):
         n_agents = agents.shape[1]
         z_src = th.relu(self._encode_sources(agents, opponents))  # (R, N + M, d)
         src_mask = th.cat([agents_mask, opponents_mask], dim=1)
+        own = 0.0 if self.residual is None else self.residual(z_src[:, n_agents:])
         if kernels.usable(z_src):
             # Scores, softmax and aggregation in one compiled loop over the rows (sb3_rgr/kernels).
             present = src_mask.bool()
@@ -162,7 +170,7 @@ class OpponentGraphReasoning(nn.Module):
             aggregated = kernels.PairAttention.apply(
                 z_src, self.pair_score.weight, mask, opponents.shape[1], self.negative_slope
             )
-            return th.relu(self.message(aggregated))
+            return th.relu(self.message(aggregated) + own)
         # a^T [z_j || z_k] splits into a target and a source term: (R, M, 1) + (R, 1, N + M); the opponents
         # are the last M sources, so one small matmul gives both terms.
         terms = self.pair_score(z_src)  # (R, N + M, 2)
@@ -170,7 +178,7 @@ class OpponentGraphReasoning(nn.Module):
         scores = F.leaky_relu(scores, self.negative_slope)
         weights = masked_softmax(scores, src_mask[:, None, :])
         # sum_k a_jk W z_k = W (sum_k a_jk z_k): the linear map runs on M rows instead of N + M.
-        return th.relu(self.message(weights @ z_src))
+        return th.relu(self.message(weights @ z_src) + own)
 
 
 class StatePredictor(nn.Module):

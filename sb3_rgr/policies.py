@@ -21,7 +21,7 @@ from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 
 CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order",
-                  "opponent_summary")
+                  "opponent_summary", "relation_residual")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -175,11 +175,12 @@ class RGRPolicy(TeamPolicy):
     :param lstm_order: ``"nearest"``: the opponent LSTM reads the alive opponents nearest-first; ``"index"``: slot order
     :param opponent_summary: ``"lstm"`` (the paper) or ``"mean"`` (ablation: a projected mean over the alive
         opponents instead of the LSTM)
+    :param relation_residual: the opponent relation graph adds each opponent's own encoding back to its message
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
     :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
-    :param features_extractor_kwargs: further extractor arguments (not the eight above)
+    :param features_extractor_kwargs: further extractor arguments (not the nine above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
         predictions come from the actor's extractor
     :param optimizer_class: the optimizer
@@ -203,6 +204,7 @@ class RGRPolicy(TeamPolicy):
         opponent_graph: bool = True,
         lstm_order: str = "nearest",
         opponent_summary: str = "lstm",
+        relation_residual: bool = False,
         critic_opponent_graph: bool | None = None,
         critic_features: str = "graph",
         critic_ally_slots: int | None = None,
@@ -227,6 +229,7 @@ class RGRPolicy(TeamPolicy):
             opponent_graph=opponent_graph,
             lstm_order=lstm_order,
             opponent_summary=opponent_summary,
+            relation_residual=relation_residual,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:

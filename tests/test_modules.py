@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch as th
 
+from sb3_rgr import kernels
 from sb3_rgr.modules import (
     AgentGraphReasoning,
     OpponentGraphReasoning,
@@ -107,6 +108,29 @@ def test_opponent_graph_relation_weights_are_gat_style():
     a = th.softmax(th.nn.functional.leaky_relu(e, 0.2), dim=1)
     expected = th.relu(module.message(a @ z_src))
     assert th.allclose(module(agents, th.ones(1, 2), opponents, th.ones(1, 2))[0], expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_opponent_graph_residual_keeps_each_opponents_own_state(fused, monkeypatch):
+    """With uniform relation weights every opponent's message is the same mean; the residual adds U z_j back,
+    equal to the formula, on the fused kernel and the plain path alike, and equivariant as before."""
+    if not fused:
+        monkeypatch.setattr(kernels, "usable", lambda x: False)
+    plain, residual = OpponentGraphReasoning(4, D), OpponentGraphReasoning(4, D, residual=True)
+    residual.load_state_dict(plain.state_dict(), strict=False)
+    for module in (plain, residual):
+        th.nn.init.zeros_(module.pair_score.weight)
+    agents, opponents = th.randn(3, 2, 4), th.randn(3, 3, 4)
+    ones_a, ones_o = th.ones(3, 2), th.ones(3, 3)
+    flat = plain(agents, ones_a, opponents, ones_o)
+    assert th.allclose(flat[:, :1].expand_as(flat), flat, atol=1e-6)
+    z_src = th.relu(th.cat([plain.agent_encoder[0](agents), plain.opponent_encoder[0](opponents)], dim=1))
+    expected = th.relu(plain.message(z_src.mean(dim=1, keepdim=True)) + residual.residual(z_src[:, 2:]))
+    out = residual(agents, ones_a, opponents, ones_o)
+    assert th.allclose(out, expected, atol=1e-5)
+    assert not th.allclose(out[:, :1].expand_as(out), out, atol=1e-3)
+    perm = th.tensor([2, 0, 1])
+    assert th.allclose(residual(agents, ones_a, opponents[:, perm], ones_o), out[:, perm], atol=1e-5)
 
 
 def test_state_predictor_starts_at_current_position_and_learns_displacement():
