@@ -283,3 +283,25 @@ def test_mean_opponent_summary_ablation():
     assert policy._get_constructor_parameters()["opponent_summary"] == "mean"
     with pytest.raises(ValueError, match="unknown opponent_summary"):
         RGRExtractor(space, opponent_summary="max", **SMALL)
+
+
+def test_relation_residual_is_a_recorded_policy_kwarg_and_keeps_the_promises():
+    """relation_residual=True adds the residual map to the opponent graph only, is recorded for save/load, and the
+    model keeps its invariances: dead opponents change nothing, every team size runs on one state dict."""
+    policy = make_policy(3, 2, relation_residual=True)
+    extractor = policy.features_extractor
+    assert extractor.relation_graph.residual is not None
+    assert make_policy(3, 2).features_extractor.relation_graph.residual is None
+    params = policy._get_constructor_parameters()
+    assert params["relation_residual"] is True
+    RGRPolicy(**params).load_state_dict(policy.state_dict())
+    for n, m in [(2, 1), (6, 4)]:
+        make_policy(n, m, relation_residual=True).load_state_dict(policy.state_dict())
+    pos, vel, opp_pos, opp_vel, alive = random_world(4, 3, 2)
+    alive[:, 1] = False
+    moved = opp_pos.clone()
+    moved[:, 1] += 3.0
+    with th.no_grad():
+        f = policy.extract_features(team_obs(pos, vel, opp_pos, opp_vel, alive))
+        g = policy.extract_features(team_obs(pos, vel, moved, opp_vel, alive))
+    assert all(th.equal(a, b) for a, b in zip(f, g))
