@@ -164,9 +164,10 @@ class TrainArgs:
     opponent_summary: Literal["lstm", "mean"] = "lstm"
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
-    relation_residual: bool = False
+    relation_residual: bool = True
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
-    LSTM and the predictor see every opponent's own state from the first update."""
+    LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the
+    paper's eq. 6 as written; behaviour cloning 84.6 -> 95.2 % action accuracy on predator-prey, docs/cli.md)."""
     max_cycles: int = 50
     """Episode limit in steps."""
     clock: bool = False
