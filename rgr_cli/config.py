@@ -173,7 +173,8 @@ class TrainArgs:
     clock: bool = False
     """Time-aware episodes: every agent's self row carries the fraction of the episode left, and the limit ends an
     episode as a termination (PPO does not bootstrap through it). Without it the agents cannot tell a capture at step
-    45 from one at step 55, which counts as a failure."""
+    45 from one at step 55, which counts as a failure. Off: on predator-prey it learned faster for 0.3M env steps,
+    then fell far behind (docs/cli.md)."""
     reward: Reward | None = None
     """Training reward: individual (per-agent credit: own potential-based distance shaping, capture credit to the
     catcher, the team's success bonus / failure penalty) or team (every agent gets the team reward). None: the one

@@ -53,6 +53,8 @@ def load_config(run_dir: Path) -> tuple[TrainArgs, str]:
         if "critic" not in saved:
             # Folders written before --critic existed trained a graph value extractor (--no-critic-graph: TRANSFER's).
             saved["critic"] = "graph" if saved.get("critic_graph", True) else "transfer"
+        # Folders written before --relation-residual existed trained eq. 6 without it.
+        saved.setdefault("relation_residual", False)
         known = {f.name for f in dataclasses.fields(TrainArgs)}
         args = TrainArgs(**{k: v for k, v in saved.items() if k in known})
     except FileNotFoundError:

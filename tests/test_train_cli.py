@@ -284,3 +284,10 @@ def test_run_folders_from_before_the_critic_option_load_with_their_critic(tmp_pa
         (run / "config.json").write_text(json.dumps({"run_name": "r", "args": {"seed": 3, **saved}}))
         args, _ = runs.load_config(run)
         assert (args.critic, args.seed) == (expected, 3)
+        # and without the relation residual, which did not exist either (unless the folder says so)
+        assert args.relation_residual is False
+    run = tmp_path / "new"
+    run.mkdir()
+    saved = {"critic": "mlp", "relation_residual": True}
+    (run / "config.json").write_text(json.dumps({"run_name": "r", "args": saved}))
+    assert runs.load_config(run)[0].relation_residual is True
