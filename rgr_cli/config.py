@@ -130,8 +130,8 @@ class TrainArgs:
     """GAE lambda."""
     clip_range: float = 0.2
     """PPO clipping range."""
-    ent_coef: float = 0.01
-    """Entropy coefficient (paper: 0.01)."""
+    ent_coef: float = 0.003
+    """Entropy coefficient (paper: 0.01; 0.003 measured 2-3 points higher at this budget, docs/cli.md)."""
     vf_coef: float = 0.5
     """Value loss coefficient (paper: 0.5)."""
     max_grad_norm: float = 0.5
