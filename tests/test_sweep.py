@@ -180,6 +180,9 @@ def test_smallest_study_writes_every_table_with_every_column_filled(tmp_path):
                     "## Learning curves", "## Reading"):
         assert heading in text
     assert "python sweep.py --study smoke" in text and "Total wall time" in text
+    # The setting is read from the trials' configs, not written in the report's code.
+    assert "hidden size 16, 8 games x 16 steps per update, 4 epochs of 2 minibatches" in text
+    assert "predator-prey trains on the per-agent credit" in text
     sections = {block.split("\n", 1)[0]: block for block in text.split("## ")[1:]}
 
     def table_rows(block: str) -> list[list[str]]:

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import METHOD_LABELS, Scenario, parse_scenarios
+from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, parse_scenarios
 from ..evaluation import generalization_scenarios
 from ..tables import _markdown
 from .config import Point
@@ -181,6 +181,48 @@ def reading(tasks: dict[str, list[str]], rows, ablations: dict[str, list[tuple[s
     return bullets
 
 
+INDIVIDUAL_WORDS = "per-agent credit (own potential-based distance shaping and capture credit)"
+CRITIC_WORDS = {
+    "mlp": "a value function with an MLP extractor of its own",
+    "graph": "a value function with a graph extractor of its own",
+    "transfer": "a value function with a TRANSFER extractor of its own",
+}
+
+
+def trial_config(point: Point) -> dict[str, Any] | None:
+    """The train.py arguments a trial recorded in its run folder (``config.json``), or None before it started."""
+    path = Path(point.run_dir) / "config.json"
+    return json.loads(path.read_text())["args"] if path.is_file() else None
+
+
+def setting_differences(points: Sequence[Point], study_steps: int) -> str:
+    """How the study's CPF-RGR trials differ from the paper's setting, read from the configs they recorded."""
+    configs = {}
+    for p in points:
+        task = p.key.split("__")[0]
+        config = trial_config(p) if p.method == "cpf-rgr" and not p.variant else None
+        if config is not None:
+            configs.setdefault(task, config)
+    parts = [f"a budget {PAPER_STAGE_STEPS / study_steps:.0f}x smaller per stage"]
+    for task, c in configs.items():
+        reward = c.get("reward") or TASK_REWARDS[task]
+        credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
+        parts.append(f"{task} trains on the {credit}")
+    parts.append("entity rows that carry distance and direction; opponents read nearest-first by the LSTM")
+    if configs:
+        c = next(iter(configs.values()))
+        parts.append("one extractor shared by the policy and the value function" if c.get("share_extractor")
+                     else CRITIC_WORDS.get(c.get("critic", "graph"), "a value extractor of its own"))
+        if c.get("relation_residual"):
+            parts.append("a residual that adds each opponent's own encoding to the relation graph's output")
+        parts.append(f"hidden size {c['hidden_dim']}, {c['n_envs']} games x {c['n_steps']} steps per update, "
+                     f"{c['n_epochs']} epochs of {c['n_minibatches']} minibatches, lr {c['learning_rate']:g}, "
+                     f"entropy bonus {c['ent_coef']:g} (paper: 0.01)")
+    return (f"What differs from the paper's setting (read from the trials' config.json): {'; '.join(parts)} "
+            "(docs/cli.md says how the defaults were chosen). SR and EL are comparable with the paper's, MR is not "
+            "(another reward scale).")
+
+
 def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[dict[str, Any]]], out: Path,
                 command: str, study_steps: int, seeds: Sequence[int], wall_s: float, machine: str,
                 variants: Sequence[str]) -> Path:
@@ -235,14 +277,8 @@ def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[
             lines.append(f"{task}: no curves recorded.")
     lines.append("## Reading")
     lines.append("\n".join(f"- {b}" for b in reading(tasks, rows, ablation_means)))
-    lines.append(
-        f"What differs from the paper's setting: a budget {PAPER_STAGE_STEPS / study_steps:.0f}x smaller per stage; "
-        "per-agent credit (own "
-        "potential-based distance shaping and capture credit) for predator-prey; entity rows that carry distance and "
-        "direction; opponents read nearest-first by the LSTM; a value extractor of its own; hidden size 64, 32 games "
-        "x 64 steps per update, lr 1e-3 (docs/cli.md says how these were chosen). SR and EL are comparable with the "
-        "paper's, MR is not (another reward scale)."
-    )
+    lines.append(setting_differences(points, study_steps))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n\n".join(lines) + "\n")
     return out
+
