@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import shutil
+from pathlib import Path
 
 import pytest
 import torch as th
@@ -116,3 +118,19 @@ def test_a_row_that_hears_nobody_gets_zero():
 def test_the_environment_switch_turns_the_kernel_off(monkeypatch):
     monkeypatch.setenv("SB3_RGR_KERNELS", "0")
     assert not kernels.enabled() and kernels.ops() is None
+
+
+def test_each_checkout_and_source_text_gets_its_own_build_folder(tmp_path):
+    # One shared folder made two checkouts rebuild on every switch between them (and race on the binary).
+    package = Path(kernels.__file__).parent
+    copies = []
+    for name in ("a", "b"):
+        folder = tmp_path / name
+        folder.mkdir()
+        for source in (*kernels._SOURCES, *kernels._HEADERS):
+            shutil.copy(package / source, folder / source)
+        copies.append(folder)
+    tags = [kernels._build_tag(folder) for folder in copies]
+    assert kernels._build_tag(copies[0]) == tags[0] and len({*tags, kernels._build_tag()}) == 3
+    (copies[1] / kernels._HEADERS[0]).write_text((copies[1] / kernels._HEADERS[0]).read_text() + "\n// edited\n")
+    assert kernels._build_tag(copies[1]) != tags[1]

@@ -8,9 +8,9 @@ whose fixed costs dominate a CPU update; ``team_attention.cpp`` and ``pair_atten
 loop over the rows, forward and backward (together they took about a fifth off a pp 5v2 training iteration).
 
 The build needs a C++ compiler (the first call takes about 30 s; later processes load the cached build from
-``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``). Without one, or with
-``SB3_RGR_KERNELS=0`` in the environment, everything runs on plain PyTorch operations, with a warning when
-the build failed.
+``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``, one folder per CPU, source text and
+checkout). Without one, or with ``SB3_RGR_KERNELS=0`` in the environment, everything runs on plain PyTorch
+operations, with a warning when the build failed.
 """
 
 from __future__ import annotations
@@ -25,20 +25,28 @@ import torch as th
 from torch.autograd.function import once_differentiable
 
 _SOURCES = ("team_attention.cpp", "pair_attention.cpp")
+_HEADERS = ("softmax_rows.h",)
 _FUNCTIONS = ["team_attention_forward", "team_attention_backward", "pair_attention_forward", "pair_attention_backward"]
 _NO_MASK = th.empty(0, dtype=th.bool)
 _state: dict[str, ModuleType | None] = {}
 
 
-def _cpu_tag() -> str:
-    """A short hash of this CPU's feature flags: the build uses ``-march=native``, so a cache directory
-    shared by different machines must not hand one machine's binary to another."""
+def _build_tag(here: pathlib.Path | None = None) -> str:
+    """A short hash of this CPU's feature flags, the kernels' source text and this checkout's path: the build
+    uses ``-march=native``, so a cache directory shared by different machines must not hand one machine's binary
+    to another; and PyTorch rebuilds whenever the build script changes, so two checkouts (clones, worktrees)
+    sharing one directory would rebuild on every switch between them and could load a half-written binary."""
     try:
         with open("/proc/cpuinfo") as f:
             flags = next((line for line in f if line.startswith("flags")), "")
     except OSError:
         flags = ""
-    return hashlib.sha1(flags.encode()).hexdigest()[:8]
+    here = here or pathlib.Path(__file__).parent
+    digest = hashlib.sha1(flags.encode())
+    for name in (*_SOURCES, *_HEADERS):
+        digest.update((here / name).read_bytes())
+    digest.update(str(here.resolve()).encode())
+    return digest.hexdigest()[:10]
 
 
 def enabled() -> bool:
@@ -56,7 +64,7 @@ def ops() -> ModuleType | None:
 
             here = pathlib.Path(__file__).parent
             _state["ops"] = load_inline(
-                name=f"sb3_rgr_kernels_{_cpu_tag()}",
+                name=f"sb3_rgr_kernels_{_build_tag()}",
                 cpp_sources=[(here / name).read_text() for name in _SOURCES],
                 functions=_FUNCTIONS,
                 extra_cflags=["-O3", "-march=native", "-fopenmp-simd"],
