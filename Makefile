@@ -14,8 +14,9 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 train: $(VENV)/.installed
 	$(PY) train.py
 
+# Two workers: the suite is CPU-bound and this machine has two cores (4.1 -> 2.7 min).
 test: $(VENV)/.installed
-	WANDB_MODE=disabled $(PY) -m pytest -q
+	WANDB_MODE=disabled $(PY) -m pytest -q -n 2
 
 # The reproduction study (docs/RESULTS.md); run it again after a crash and it resumes.
 reproduce: $(VENV)/.installed
