@@ -83,7 +83,8 @@ def plot_training_curves(run_dirs: Sequence[Path], labels: Sequence[str], path: 
 
 def plot_generalization(summaries: Sequence[Summary], path: str | os.PathLike) -> Path:
     """Success rate with its 95% interval against the number of opponents, one line per policy and team
-    size, to a PNG."""
+    size, to a PNG. Only ``policy``, ``scenario``, ``sr``, ``sr_low`` and ``sr_high`` are read, so the study's
+    means over seeds can be drawn the same way."""
     import matplotlib
 
     matplotlib.use("Agg")

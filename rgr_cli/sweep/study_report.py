@@ -223,10 +223,32 @@ def setting_differences(points: Sequence[Point], study_steps: int) -> str:
             "(another reward scale).")
 
 
+def generalization_figure(task: str, tests: Sequence[str], rows, references, path: Path) -> Path | None:
+    """SR against the number of opponents per method (means over seeds) and the greedy team, as a PNG; None when
+    no test scenario has results."""
+    from types import SimpleNamespace
+
+    from ..plots import plot_generalization
+
+    points = []
+    for scenario in tests:
+        for method in STUDY_METHODS:
+            label = METHOD_LABELS[method]
+            if rows.get((task, label, scenario)):
+                m = mean_row(rows[(task, label, scenario)])
+                points.append(SimpleNamespace(policy=label, scenario=scenario, sr=m["sr"], sr_low=m["sr_low"],
+                                              sr_high=m["sr_high"]))
+        greedy = next((r for r in references.get((task, scenario), []) if r["method"] == "greedy"), None)
+        if greedy is not None:
+            points.append(SimpleNamespace(policy=greedy["label"], scenario=scenario, sr=greedy["sr"],
+                                          sr_low=greedy["sr_low"], sr_high=greedy["sr_high"]))
+    return plot_generalization(points, path) if points else None
+
+
 def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[dict[str, Any]]], out: Path,
                 command: str, study_steps: int, seeds: Sequence[int], wall_s: float, machine: str,
                 variants: Sequence[str]) -> Path:
-    """Write ``out`` (RESULTS.md) and one curve PNG per task beside it; return ``out``."""
+    """Write ``out`` (RESULTS.md) and, per task, a curve PNG and a generalisation PNG beside it; return ``out``."""
     from ..plots import plot_seed_bands
 
     rows = study_rows(points)
@@ -254,6 +276,11 @@ def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[
         tests = [str(s) for s in generalization_scenarios(Scenario.parse(trained))]
         lines += [f"## Table III: {task}, the stage-1 models ({trained}) on other team sizes, unchanged",
                   table_three(task, trained, tests, rows, refs)]
+        figure = generalization_figure(task, tests, rows, refs, out.with_name(f"{out.stem}_{task}_generalization.png"))
+        if figure is not None:
+            lines.append(f"![{task} generalisation]({figure.name}) Fig. 4 style: the stage-1 models' SR (mean of "
+                         "seeds, 95 % t interval) against the number of opponents at the trained team size, beside the "
+                         "greedy team (Wilson interval).")
     ablation_means = {}
     for task, scenarios in tasks.items():
         table, means = ablation_table(task, scenarios[0], variants, rows)
