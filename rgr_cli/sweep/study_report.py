@@ -83,6 +83,11 @@ def _mean_cell(rows: list[dict[str, Any]]) -> str:
     return f"{fmt_sr(m)}, EL {m['el']:.1f}"
 
 
+def _greedy(references, task: str, scenario: str) -> dict[str, Any] | None:
+    """The greedy team's row on one scenario, if it was evaluated."""
+    return next((r for r in references.get((task, scenario), []) if r["method"] == "greedy"), None)
+
+
 def table_three(task: str, trained: str, test_scenarios: Sequence[str], rows, references) -> str:
     methods = [METHOD_LABELS[m] for m in STUDY_METHODS]
     header = ["Test scenario", *[f"{m} SR % (mean of seeds [95% CI]), EL" for m in methods], "Greedy SR %",
@@ -90,7 +95,7 @@ def table_three(task: str, trained: str, test_scenarios: Sequence[str], rows, re
     body = []
     for scenario in test_scenarios:
         paper = PAPER_GENERALIZATION.get((task, trained, scenario))
-        greedy = next((r for r in references.get((task, scenario), []) if r["method"] == "greedy"), None)
+        greedy = _greedy(references, task, scenario)
         body.append([f"{scenario}{' (trained)' if scenario == trained else ''}",
                      *[_mean_cell(rows.get((task, m, scenario), [])) for m in methods],
                      f"{greedy['sr']:.1f}" if greedy else "-",
@@ -238,7 +243,7 @@ def generalization_figure(task: str, tests: Sequence[str], rows, references, pat
                 m = mean_row(rows[(task, label, scenario)])
                 points.append(SimpleNamespace(policy=label, scenario=scenario, sr=m["sr"], sr_low=m["sr_low"],
                                               sr_high=m["sr_high"]))
-        greedy = next((r for r in references.get((task, scenario), []) if r["method"] == "greedy"), None)
+        greedy = _greedy(references, task, scenario)
         if greedy is not None:
             points.append(SimpleNamespace(policy=greedy["label"], scenario=scenario, sr=greedy["sr"],
                                           sr_low=greedy["sr_low"], sr_high=greedy["sr_high"]))
@@ -308,4 +313,3 @@ def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n\n".join(lines) + "\n")
     return out
-
