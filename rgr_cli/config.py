@@ -120,6 +120,9 @@ class TrainArgs:
     lr_schedule: Literal["constant", "linear"] = "constant"
     """constant: --learning-rate throughout; linear: from --learning-rate down towards 0 over each curriculum stage
     (the update that starts at fraction f of the stage's budget uses (1 - f) x --learning-rate)."""
+    lr_decay_from: float = 0.0
+    """With --lr-schedule linear: the fraction f0 of each stage's budget where the decay starts; before it the rate
+    is --learning-rate, after it (1 - f) / (1 - f0) x --learning-rate (0: decay from the first update)."""
     n_minibatches: int = 16
     """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
     n_epochs: int = 4
@@ -256,7 +259,7 @@ def reward_of(args: TrainArgs) -> str:
 def learning_rate_at(args: TrainArgs, stage_fraction: float) -> float:
     """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of its stage's budget."""
     if args.lr_schedule == "linear":
-        return args.learning_rate * (1.0 - stage_fraction)
+        return args.learning_rate * min(1.0, (1.0 - stage_fraction) / (1.0 - args.lr_decay_from))
     return args.learning_rate
 
 
@@ -318,10 +321,11 @@ def validate_train(args: TrainArgs) -> None:
     if args.stage_until_success is not None:
         _require(0.0 < args.stage_until_success <= 1.0,
                  f"--stage-until-success must be in (0, 1], got {args.stage_until_success}")
-    for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef", "max_grad_norm",
-                 "pred_coef", "beta", "intrinsic_sign"):
+    for name in ("learning_rate", "lr_decay_from", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef",
+                 "max_grad_norm", "pred_coef", "beta", "intrinsic_sign"):
         _finite(name.replace("_", "-"), getattr(args, name))
     _require(args.learning_rate > 0, f"--learning-rate must be > 0, got {args.learning_rate}")
+    _require(0.0 <= args.lr_decay_from < 1.0, f"--lr-decay-from must be in [0, 1), got {args.lr_decay_from}")
     _require(0.0 <= args.gamma <= 1.0, f"--gamma must be in [0, 1], got {args.gamma}")
     _require(args.shaping_gamma is None or 0.0 <= args.shaping_gamma <= 1.0,
              f"--shaping-gamma must be in [0, 1], got {args.shaping_gamma}")

@@ -290,6 +290,9 @@ def test_linear_learning_rate_schedule():
     assert learning_rate_at(TrainArgs(learning_rate=0.002), 0.75) == 0.002
     linear = TrainArgs(learning_rate=0.002, lr_schedule="linear")
     assert learning_rate_at(linear, 0.0) == 0.002 and abs(learning_rate_at(linear, 0.75) - 0.0005) < 1e-12
+    late = TrainArgs(learning_rate=0.002, lr_schedule="linear", lr_decay_from=0.5)
+    assert learning_rate_at(late, 0.25) == 0.002 and learning_rate_at(late, 0.5) == 0.002
+    assert abs(learning_rate_at(late, 0.75) - 0.001) < 1e-12
 
 
 def test_train_reward_default_follows_the_task():

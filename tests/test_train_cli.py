@@ -67,6 +67,7 @@ def test_help_lists_every_option():
     (["--method", "gnn"], "invalid choice 'gnn' for argument '--method'"),
     (["--reward", "shared"], "invalid choice 'shared' for argument '--reward'"),
     (["--shaping-gamma", "1.5"], "--shaping-gamma must be in [0, 1], got 1.5"),
+    (["--lr-decay-from", "1"], "--lr-decay-from must be in [0, 1), got 1.0"),
     (["--critic", "gnn"], "invalid choice 'gnn' for argument '--critic'"),
 ])
 def test_bad_values_exit_with_one_line(args, reason):
