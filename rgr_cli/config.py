@@ -117,12 +117,12 @@ class TrainArgs:
 
     learning_rate: float = 1e-3
     """Adam learning rate."""
-    lr_schedule: Literal["constant", "linear"] = "constant"
-    """constant: --learning-rate throughout; linear: from --learning-rate down towards 0 over each curriculum stage
-    (the update that starts at fraction f of the stage's budget uses (1 - f) x --learning-rate)."""
-    lr_decay_from: float = 0.0
-    """With --lr-schedule linear: the fraction f0 of each stage's budget where the decay starts; before it the rate
-    is --learning-rate, after it (1 - f) / (1 - f0) x --learning-rate (0: decay from the first update)."""
+    lr_schedule: Literal["constant", "linear"] = "linear"
+    """constant: --learning-rate throughout; linear: --learning-rate until --lr-decay-from, then linearly down
+    towards 0 at the end of each curriculum stage."""
+    lr_decay_from: float = 0.5
+    """With --lr-schedule linear: the fraction f0 of each stage's budget where the decay starts; the update that
+    starts at fraction f >= f0 uses (1 - f) / (1 - f0) x --learning-rate (0: decay from the first update)."""
     n_minibatches: int = 16
     """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
     n_epochs: int = 4
@@ -211,6 +211,7 @@ PAPER_PPO = dict(
     updates_per_stage=5000,
     # The paper states only the loss weights and the rollout size; the rest follows TRANSFER's code.
     learning_rate=1e-4,
+    lr_schedule="constant",
     n_epochs=4,
     n_minibatches=32,
     gamma=0.99,

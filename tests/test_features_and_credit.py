@@ -287,8 +287,8 @@ def test_mlp_critic_for_cpf_rgr(tmp_path):
 def test_linear_learning_rate_schedule():
     from rgr_cli.config import TrainArgs, learning_rate_at
 
-    assert learning_rate_at(TrainArgs(learning_rate=0.002), 0.75) == 0.002
-    linear = TrainArgs(learning_rate=0.002, lr_schedule="linear")
+    assert learning_rate_at(TrainArgs(learning_rate=0.002, lr_schedule="constant"), 0.75) == 0.002
+    linear = TrainArgs(learning_rate=0.002, lr_schedule="linear", lr_decay_from=0.0)
     assert learning_rate_at(linear, 0.0) == 0.002 and abs(learning_rate_at(linear, 0.75) - 0.0005) < 1e-12
     late = TrainArgs(learning_rate=0.002, lr_schedule="linear", lr_decay_from=0.5)
     assert learning_rate_at(late, 0.25) == 0.002 and learning_rate_at(late, 0.5) == 0.002

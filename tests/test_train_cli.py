@@ -82,12 +82,12 @@ def test_linear_lr_schedule_and_mlp_critic_through_train_py(tmp_path):
     from sb3_rgr import RGRPPO
 
     run = tmp_path / "run"
-    result = train(*TINY, "--total-timesteps", "96", "--lr-schedule", "linear", "--learning-rate", "0.003",
-                   "--critic", "mlp", "--run-dir", str(run))
+    result = train(*TINY, "--total-timesteps", "96", "--lr-schedule", "linear", "--lr-decay-from", "0.5",
+                   "--learning-rate", "0.003", "--critic", "mlp", "--run-dir", str(run))
     assert result.returncode == 0, result.stderr
     model = RGRPPO.load(run / "model.zip", device="cpu")
-    # Three updates of 32 env steps: the last one started at 2/3 of the stage, so it ran at 1/3 of the rate.
-    assert abs(model.policy.optimizer.param_groups[0]["lr"] - 0.001) < 1e-9
+    # Three updates of 32 env steps: the last one started at 2/3 of the stage, 1/3 of the way down from 1/2.
+    assert abs(model.policy.optimizer.param_groups[0]["lr"] - 0.002) < 1e-9
     assert model.policy.critic_features == "mlp"
     from rgr_cli.runlog import read_progress_csv
 
