@@ -181,7 +181,8 @@ def test_smallest_study_writes_every_table_with_every_column_filled(tmp_path):
         assert heading in text
     assert "python sweep.py --study smoke" in text and "Total wall time" in text
     # The setting is read from the trials' configs, not written in the report's code.
-    assert "hidden size 16, 8 games x 16 steps per update, 4 epochs of 2 minibatches" in text
+    assert "hidden size 16, 8 games x 16 steps per update, 4 epochs of 2 minibatches, lr 0.001 for the first 50% " \
+        "of each stage, then linearly down to 0" in text
     assert "predator-prey trains on the per-agent credit" in text
     sections = {block.split("\n", 1)[0]: block for block in text.split("## ")[1:]}
 
@@ -203,3 +204,13 @@ def test_smallest_study_writes_every_table_with_every_column_filled(tmp_path):
     # Every cell comes from a run folder with its config: 3 methods + 4 ablations, one seed.
     configs = sorted((tmp_path / "study").glob("*/config.json"))
     assert len(configs) == 7
+
+
+def test_study_report_names_the_learning_rate_schedule():
+    from rgr_cli.sweep.study_report import _lr_words
+
+    assert _lr_words({"learning_rate": 1e-3}) == "lr 0.001"  # configs written before the schedule existed
+    assert _lr_words({"learning_rate": 1e-3, "lr_schedule": "linear", "lr_decay_from": 0.0}) == \
+        "lr 0.001, linearly down to 0"
+    assert _lr_words({"learning_rate": 1e-3, "lr_schedule": "linear", "lr_decay_from": 0.5}) == \
+        "lr 0.001 for the first 50% of each stage, then linearly down to 0"

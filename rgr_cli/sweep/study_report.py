@@ -200,6 +200,16 @@ def trial_config(point: Point) -> dict[str, Any] | None:
     return json.loads(path.read_text())["args"] if path.is_file() else None
 
 
+def _lr_words(config: dict) -> str:
+    """The learning rate and its schedule of a trial's recorded config (older configs: constant)."""
+    words = f"lr {config['learning_rate']:g}"
+    if config.get("lr_schedule", "constant") != "linear":
+        return words
+    start = config.get("lr_decay_from", 0.0)
+    return words + (f" for the first {start:.0%} of each stage, then linearly down to 0" if start
+                    else ", linearly down to 0")
+
+
 def setting_differences(points: Sequence[Point], study_steps: int) -> str:
     """How the study's CPF-RGR trials differ from the paper's setting, read from the configs they recorded."""
     configs = {}
@@ -221,7 +231,7 @@ def setting_differences(points: Sequence[Point], study_steps: int) -> str:
         if c.get("relation_residual"):
             parts.append("a residual that adds each opponent's own encoding to the relation graph's output")
         parts.append(f"hidden size {c['hidden_dim']}, {c['n_envs']} games x {c['n_steps']} steps per update, "
-                     f"{c['n_epochs']} epochs of {c['n_minibatches']} minibatches, lr {c['learning_rate']:g}, "
+                     f"{c['n_epochs']} epochs of {c['n_minibatches']} minibatches, {_lr_words(c)}, "
                      f"entropy bonus {c['ent_coef']:g} (paper: 0.01)")
     return (f"What differs from the paper's setting (read from the trials' config.json): {'; '.join(parts)} "
             "(docs/cli.md says how the defaults were chosen). SR and EL are comparable with the paper's, MR is not "
