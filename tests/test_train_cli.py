@@ -86,7 +86,8 @@ def test_linear_lr_schedule_and_mlp_critic_through_train_py(tmp_path):
                    "--learning-rate", "0.003", "--critic", "mlp", "--run-dir", str(run))
     assert result.returncode == 0, result.stderr
     model = RGRPPO.load(run / "model.zip", device="cpu")
-    # Three updates of 32 env steps: the last one started at 2/3 of the stage, 1/3 of the way down from 1/2.
+    # Three updates of 32 env steps: the last one started at 2/3 of the stage, a third of the way into a decay
+    # that starts at 1/2, so it ran at (1 - 2/3) / (1 - 1/2) = 2/3 of the rate.
     assert abs(model.policy.optimizer.param_groups[0]["lr"] - 0.002) < 1e-9
     assert model.policy.critic_features == "mlp"
     from rgr_cli.runlog import read_progress_csv

@@ -245,18 +245,19 @@ def generalization_figure(task: str, tests: Sequence[str], rows, references, pat
 
     from ..plots import plot_generalization
 
+    def point(policy: str, scenario: str, row: dict[str, Any]) -> SimpleNamespace:
+        return SimpleNamespace(policy=policy, scenario=scenario, sr=row["sr"], sr_low=row["sr_low"],
+                               sr_high=row["sr_high"])
+
     points = []
     for scenario in tests:
         for method in STUDY_METHODS:
             label = METHOD_LABELS[method]
             if rows.get((task, label, scenario)):
-                m = mean_row(rows[(task, label, scenario)])
-                points.append(SimpleNamespace(policy=label, scenario=scenario, sr=m["sr"], sr_low=m["sr_low"],
-                                              sr_high=m["sr_high"]))
+                points.append(point(label, scenario, mean_row(rows[(task, label, scenario)])))
         greedy = _greedy(references, task, scenario)
         if greedy is not None:
-            points.append(SimpleNamespace(policy=greedy["label"], scenario=scenario, sr=greedy["sr"],
-                                          sr_low=greedy["sr_low"], sr_high=greedy["sr_high"]))
+            points.append(point(greedy["label"], scenario, greedy))
     return plot_generalization(points, path) if points else None
 
 
