@@ -15,6 +15,14 @@ from .config import TaskConfig
 from .physics import MOVES, integrate, pairwise_offsets
 
 
+def _states(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """Float32 rows ``(E * K, 4)`` of positions and velocities ``(E, K, 2)``."""
+    out = np.empty((*pos.shape[:-1], 4), np.float32)
+    out[..., :2] = pos
+    out[..., 2:] = vel
+    return out.reshape(-1, 4)
+
+
 class BatchedTask:
     """Base class of a batched adversarial particle task.
 
@@ -56,17 +64,23 @@ class BatchedTask:
         self.rngs[env] = np.random.default_rng(seed)
 
     def reset(self, envs: np.ndarray | list[int]) -> None:
-        """Start new episodes in the given environments (one generator draw sequence each)."""
-        for e in envs:
-            rng = self.rngs[e]
-            self.team_key[e] = rng.integers(layout.TEAM_KEY_RANGE)
-            agent_pos, opp_pos = self._spawn(rng)
-            self.agent_pos[e] = agent_pos
-            self.opp_pos[e] = opp_pos
+        """Start new episodes in the given (distinct) environments, one generator draw sequence each."""
+        envs = np.asarray(envs, dtype=np.int64).reshape(-1)
+        rngs = [self.rngs[e] for e in envs.tolist()]
+        # Every environment draws its key before its spawn, as a lone environment does.
+        self.team_key[envs] = [rng.integers(layout.TEAM_KEY_RANGE) for rng in rngs]
+        self.agent_pos[envs], self.opp_pos[envs] = self._spawn_many(rngs)
         self.agent_vel[envs] = 0.0
         self.opp_vel[envs] = 0.0
         self.alive[envs] = True
         self.t[envs] = 0
+
+    def _spawn_many(self, rngs: list[np.random.Generator]) -> tuple[np.ndarray, np.ndarray]:
+        """Initial positions ``(K, N, 2)`` and ``(K, M, 2)`` of ``K`` environments, one generator each; a task may
+        batch the work as long as each generator sees the draws :meth:`_spawn` makes."""
+        spawns = [self._spawn(rng) for rng in rngs]
+        return np.array([a for a, _ in spawns]).reshape(-1, self.n_agents, 2), np.array(
+            [o for _, o in spawns]).reshape(-1, self.n_opponents, 2)
 
     def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Advance every environment by one step.
@@ -145,33 +159,29 @@ class BatchedTask:
         """Entity observations of every agent of the given environments, rows team-contiguous.
 
         :return: the layout's keys, each ``(len(envs) * N, ...)`` float32; entity rows carry the columns of
-            :mod:`sb3_rgr.layout` (``entity_dim`` of them)
+            :mod:`sb3_rgr.layout` (``entity_dim`` of them). Every array is new: callers may keep them.
         """
         f32 = np.float32
         E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
-        # Tables are built as flat row gathers minus repeated observer rows: numpy broadcasting over small
-        # trailing axes is several times slower than contiguous row operations.
-        own = np.concatenate([self.agent_pos[envs], self.agent_vel[envs]], axis=-1).astype(f32).reshape(E * N, 4)
-        origin = own.copy()
-        origin[:, 2:] = 0.0
-        allies = own.take(self._ally_rows[: E * N * (N - 1)], axis=0)
-        allies -= np.repeat(origin, N - 1, axis=0)
-        opp = np.concatenate([self.opp_pos[envs], self.opp_vel[envs]], axis=-1).astype(f32).reshape(E * M, 4)
-        opponents = opp.take(self._opp_rows[: E * N * M], axis=0)
-        opponents -= np.repeat(origin, M, axis=0)
-        mask = np.repeat(self.alive[envs].astype(f32), N, axis=0)  # (E * N, M)
-        ally_extras = opp_extras = None
+        own = np.empty((E * N, self.self_dim), f32)
+        agents = _states(self.agent_pos[envs], self.agent_vel[envs])  # (E * N, 4)
+        own[:, :4] = agents
+        allies = self._entity_table(agents, self._ally_rows[: E * N * (N - 1)], agents, N - 1)
+        opponents = self._entity_table(
+            _states(self.opp_pos[envs], self.opp_vel[envs]), self._opp_rows[: E * N * M], agents, M
+        )
         if self.entity_extras:
-            ally_extras = self._entity_extras(self.agent_pos[envs]).reshape(E * N, -1).take(
+            allies[:, layout.ENTITY_DIM:] = self._entity_extras(self.agent_pos[envs]).reshape(E * N, -1).take(
                 self._ally_rows[: E * N * (N - 1)], axis=0)
-            opp_extras = self._entity_extras(self.opp_pos[envs]).reshape(E * M, -1).take(
+            opponents[:, layout.ENTITY_DIM:] = self._entity_extras(self.opp_pos[envs]).reshape(E * M, -1).take(
                 self._opp_rows[: E * N * M], axis=0)
-        allies = layout.entity_rows(allies[:, :2], allies[:, 2:], extras=ally_extras)
-        opponents = layout.entity_rows(opponents[:, :2], opponents[:, 2:], mask.reshape(-1), opp_extras)
+        mask = np.repeat(self.alive[envs].astype(f32), N, axis=0)  # (E * N, M)
+        dead = np.flatnonzero(mask == 0)
+        if dead.size:
+            opponents[dead] = 0.0
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         if self.config.clock:
-            left = 1.0 - self.t[envs].astype(f32) / f32(self.config.max_cycles)
-            own = np.concatenate([own, np.repeat(left, N)[:, None]], axis=1)
+            own[:, 4] = np.repeat(1.0 - self.t[envs].astype(f32) / f32(self.config.max_cycles), N)
         return {
             layout.SELF: own,
             layout.ALLIES: allies.reshape(E * N, N - 1, self.entity_dim),
@@ -180,6 +190,23 @@ class BatchedTask:
             layout.OPPONENTS_MASK: mask,
             layout.TEAM: np.repeat(team, N, axis=0),
         }
+
+    def _entity_table(self, states: np.ndarray, rows: np.ndarray, observers: np.ndarray, k: int) -> np.ndarray:
+        """Entity rows ``(len(rows), entity_dim)`` of ``states[rows]`` seen by each of ``observers`` in turn.
+
+        :param states: ``(S, 4)`` float32 world positions and velocities of the entities
+        :param rows: entity of every output row, ``k`` consecutive rows per observer
+        :param observers: ``(len(rows) // k, 4)`` float32 states of the observing agents
+        """
+        table = np.empty((len(rows), self.entity_dim), np.float32)
+        # Position and velocity travel as one 16-byte item: numpy gathers and copies whole items at the cost of a
+        # single float, while a trailing axis of 4 (or 7) floats takes its slow path.
+        packed = np.ndarray((len(rows),), dtype="V16", buffer=table, strides=(table.strides[0],))
+        packed[...] = states.view("V16").reshape(-1).take(rows)
+        # Relative positions as complex pairs, for the same reason; the subtraction is exact per component.
+        rel = table[:, layout.POS].view(np.complex64)[:, 0]
+        rel -= np.repeat(np.ascontiguousarray(observers[:, :2]).view(np.complex64)[:, 0], k)
+        return layout.fill_distances(table)
 
     @property
     def self_dim(self) -> int:

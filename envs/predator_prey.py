@@ -21,17 +21,28 @@ class PredatorPreyTask(BatchedTask):
     config: PredatorPreyConfig
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        agents, prey = self._spawn_many([rng])
+        return agents[0], prey[0]
+
+    def _spawn_many(self, rngs: list[np.random.Generator]) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
         lim = 0.9 * cfg.arena_half_size
-        agents = rng.uniform(-lim, lim, (self.n_agents, 2))
-        prey = rng.uniform(-lim, lim, (self.n_opponents, 2))
-        # Resample crowded prey a bounded number of times; a crowded arena may leave a few close.
+        N, M = self.n_agents, self.n_opponents
+        draws = [(rng.uniform(-lim, lim, (N, 2)), rng.uniform(-lim, lim, (M, 2))) for rng in rngs]
+        agents = np.array([a for a, _ in draws]).reshape(-1, N, 2)
+        prey = np.array([p for _, p in draws]).reshape(-1, M, 2)
+        # Resample crowded prey a bounded number of times; a crowded arena may leave a few close. The check runs on
+        # every environment at once; only the redraws, from each environment's own generator, go one by one.
         for _ in range(64):
-            d = prey[:, None] - agents[None]
-            crowded = (d * d).sum(axis=-1).min(axis=1) < cfg.spawn_clearance**2
-            if not crowded.any():
+            d = prey[:, :, None] - agents[:, None]
+            crowded = (d * d).sum(axis=-1).min(axis=2) < cfg.spawn_clearance**2  # (K, M)
+            counts = crowded.sum(axis=1)
+            redraw = np.flatnonzero(counts)
+            if not redraw.size:
                 break
-            prey[crowded] = rng.uniform(-lim, lim, (int(crowded.sum()), 2))
+            # Boolean assignment fills environments in order, matching the concatenated redraws.
+            prey[crowded] = np.concatenate([rngs[k].uniform(-lim, lim, (c, 2)) for k, c in
+                                            zip(redraw.tolist(), counts[redraw].tolist())])
         return agents, prey
 
     def _opponent_accel(self) -> np.ndarray:

@@ -76,7 +76,9 @@ class NativeVecEnv(VecEnv):
         N = self.n_agents
         done = out["terminated"] | out["truncated"]
         rows = zip(out["alive"].tolist(), out["captures"].tolist(), out["success"].tolist())
-        infos = [{"opponents_alive": a, "captures": c, "success": s} for a, c, s in rows for _ in range(N)]
+        games = [{"opponents_alive": a, "captures": c, "success": s} for a, c, s in rows]
+        # One dict per row (callers may write into them); copying a game's dict is cheaper than building it anew.
+        infos = [info.copy() for info in games for _ in range(N)]
         ended = np.flatnonzero(done)
         if ended.size:
             rows_idx = (ended[:, None] * N + np.arange(N)).ravel()

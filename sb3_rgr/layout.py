@@ -106,15 +106,40 @@ def entity_rows(
     :return: ``(..., K, ENTITY_DIM + X)`` float32
     """
     rel_pos = np.asarray(rel_pos, dtype=np.float32)
-    x, y = rel_pos[..., 0], rel_pos[..., 1]
-    dist = np.sqrt(x * x + y * y)
-    inv = np.divide(1.0, dist, out=np.zeros_like(dist), where=dist > 0)
-    columns = [rel_pos, np.asarray(vel, dtype=np.float32), dist[..., None], rel_pos * inv[..., None]]
-    if extras is not None:
-        columns.append(np.asarray(extras, dtype=np.float32))
-    rows = np.concatenate(columns, axis=-1)
+    vel = np.asarray(vel, dtype=np.float32)
+    extras = None if extras is None else np.asarray(extras, dtype=np.float32)
+    n_extra = 0 if extras is None else extras.shape[-1]
+    rows = np.empty((*np.broadcast_shapes(rel_pos.shape, vel.shape)[:-1], ENTITY_DIM + n_extra), np.float32)
+    # Column by column: numpy copies along a long strided axis far faster than along a trailing axis of 2.
+    for c in range(2):
+        rows[..., POS.start + c] = rel_pos[..., c]
+        rows[..., VEL.start + c] = vel[..., c]
+    for c in range(n_extra):
+        rows[..., ENTITY_DIM + c] = extras[..., c]
+    fill_distances(rows)
     if mask is not None:
         rows *= np.asarray(mask, dtype=np.float32)[..., None]
+    return rows
+
+
+def fill_distances(rows: np.ndarray) -> np.ndarray:
+    """Write the ``DIST`` and ``DIR`` columns of float32 entity rows ``(..., F_e)`` from their ``POS`` columns.
+
+    In place; returns ``rows``. This is the single definition of those columns, shared by :func:`entity_rows`
+    and the batched environments, which gather the other columns into their output buffers themselves.
+    """
+    # Contiguous copies first: the arithmetic on them vectorises, on the strided columns it does not.
+    x, y = rows[..., POS.start].copy(), rows[..., POS.start + 1].copy()
+    dist = x * x
+    dist += y * y
+    np.sqrt(dist, out=dist)
+    rows[..., DIST] = dist
+    # 1 / d where d > 0 and exactly 0 at d == 0, without np.divide's slow where= path.
+    inv = (dist > 0) / (dist + (dist == 0))
+    x *= inv
+    y *= inv
+    rows[..., DIR.start] = x
+    rows[..., DIR.start + 1] = y
     return rows
 
 

@@ -328,3 +328,131 @@ def test_rgb_frames(task):
     venv.reset()
     assert venv.render().shape == (512, 512, 3)
     assert predator_prey_v0.parallel_env().render() is None
+
+
+def _reference_observation(task) -> dict[str, np.ndarray]:
+    """``observe()`` written out row by row from the world state: the float32 definition of every column."""
+    f32 = np.float32
+    E, N, M, F = task.n_envs, task.n_agents, task.n_opponents, task.entity_dim
+    obs = {
+        layout.SELF: np.zeros((E * N, task.self_dim), f32),
+        layout.ALLIES: np.zeros((E * N, N - 1, F), f32),
+        layout.ALLIES_MASK: np.ones((E * N, N - 1), f32),
+        layout.OPPONENTS: np.zeros((E * N, M, F), f32),
+        layout.OPPONENTS_MASK: np.zeros((E * N, M), f32),
+        layout.TEAM: np.zeros((E * N, 2), f32),
+    }
+
+    def entity(me, pos, vel):
+        rel = pos.astype(f32) - me.astype(f32)
+        dist = np.sqrt(rel[0] * rel[0] + rel[1] * rel[1])
+        direction = rel / dist if dist > 0 else np.zeros(2, f32)
+        row = [*rel, *vel.astype(f32), dist, *direction]
+        if task.entity_extras:
+            row.append(f32(np.hypot(*pos)))  # distance to the base at the origin
+        return row
+
+    for e in range(E):
+        for i in range(N):
+            r = e * N + i
+            me = task.agent_pos[e, i]
+            own = [*me.astype(f32), *task.agent_vel[e, i].astype(f32)]
+            if task.config.clock:
+                own.append(1.0 - f32(task.t[e]) / f32(task.config.max_cycles))
+            obs[layout.SELF][r] = own
+            mates = [j for j in range(N) if j != i]
+            for c, j in enumerate(mates):
+                obs[layout.ALLIES][r, c] = entity(me, task.agent_pos[e, j], task.agent_vel[e, j])
+            for j in range(M):
+                if task.alive[e, j]:
+                    obs[layout.OPPONENTS][r, j] = entity(me, task.opp_pos[e, j], task.opp_vel[e, j])
+                    obs[layout.OPPONENTS_MASK][r, j] = 1.0
+            obs[layout.TEAM][r] = [task.team_key[e], task.t[e]]
+    return obs
+
+
+@pytest.mark.parametrize(
+    "name,n,m,options",
+    [
+        ("predator-prey", 1, 1, {}),
+        ("predator-prey", 5, 2, {}),
+        ("predator-prey", 20, 6, {"clock": True}),
+        ("defender-attacker", 1, 1, {}),
+        ("defender-attacker", 10, 15, {}),
+    ],
+)
+def test_observe_matches_a_row_by_row_reference(name, n, m, options):
+    venv = envs.make_vec_env(name, 4, n, m, seed=6, monitor=False, max_cycles=400, **options)
+    task = venv.task
+    rng = np.random.default_rng(1)
+    venv.reset()
+    for _ in range(12):
+        venv.step(rng.integers(5, size=venv.num_envs))
+    # Some opponents dead (one environment with none left), two teammates exactly on top of each other, one
+    # agent pinned in a corner: the zero-distance and masked cases.
+    task.alive[0, ::2] = False
+    task.alive[1] = False
+    task.agent_pos[2, -1] = task.agent_pos[2, 0]
+    task.agent_pos[3, 0] = [-2.0 + task.config.agent_size] * 2
+    obs, ref = task.observe(), _reference_observation(task)
+    assert obs.keys() == ref.keys()
+    for k in layout.KEYS:
+        assert obs[k].shape == ref[k].shape and obs[k].dtype == np.float32, k
+        np.testing.assert_allclose(obs[k], ref[k], rtol=1e-6, atol=1e-7, err_msg=k)
+    # A subset of environments (what an automatic reset asks for) gives exactly those environments' rows.
+    envs_ = np.array([3, 1])
+    part = task.observe(envs_)
+    rows = (envs_[:, None] * n + np.arange(n)).ravel()
+    for k in layout.KEYS:
+        np.testing.assert_array_equal(part[k], obs[k][rows], err_msg=k)
+
+
+def test_observations_are_fresh_arrays():
+    """The env never writes into an observation it returned: SB3 keeps the last one across a step."""
+    venv = envs.make_vec_env("predator-prey", 3, 4, 2, seed=0, monitor=False, max_cycles=5)
+    rng = np.random.default_rng(0)
+    kept = [venv.reset()]
+    copies = [{k: v.copy() for k, v in kept[0].items()}]
+    for _ in range(12):  # across automatic resets
+        obs, *_ = venv.step(rng.integers(5, size=venv.num_envs))
+        kept.append(obs)
+        copies.append({k: v.copy() for k, v in obs.items()})
+    for o, c in zip(kept, copies):
+        for k in layout.KEYS:
+            np.testing.assert_array_equal(o[k], c[k])
+
+
+def _spawn_one_by_one(cfg, rng: np.random.Generator):
+    """Predator-prey's spawn of one environment, written out: the draw sequence a generator must see."""
+    lim = 0.9 * cfg.arena_half_size
+    agents = rng.uniform(-lim, lim, (cfg.n_agents, 2))
+    prey = rng.uniform(-lim, lim, (cfg.n_opponents, 2))
+    for _ in range(64):
+        d = prey[:, None] - agents[None]
+        crowded = (d * d).sum(axis=-1).min(axis=1) < cfg.spawn_clearance**2
+        if not crowded.any():
+            break
+        prey[crowded] = rng.uniform(-lim, lim, (int(crowded.sum()), 2))
+    return agents, prey
+
+
+@pytest.mark.parametrize("clearance", [0.4, 1.2])
+def test_batched_spawn_replays_each_generator(clearance):
+    """Spawning many environments at once draws from each generator what spawning it alone does."""
+    cfg = make_config("predator-prey", 20, 6, spawn_clearance=clearance)  # 1.2: many crowded redraws
+    task = PredatorPreyTask(cfg, n_envs=5)
+    agents, prey = task._spawn_many([np.random.default_rng(s) for s in range(5)])
+    for s in range(5):
+        a, p = _spawn_one_by_one(cfg, np.random.default_rng(s))
+        np.testing.assert_array_equal(agents[s], a)
+        np.testing.assert_array_equal(prey[s], p)
+    # and through reset(): the team key first, then the spawn, per environment
+    for s in range(5):
+        task.seed(s, 10 + s)
+    task.reset(np.arange(5))
+    for s in range(5):
+        rng = np.random.default_rng(10 + s)
+        assert task.team_key[s] == rng.integers(layout.TEAM_KEY_RANGE)
+        a, p = _spawn_one_by_one(cfg, rng)
+        np.testing.assert_array_equal(task.agent_pos[s], a)
+        np.testing.assert_array_equal(task.opp_pos[s], p)
