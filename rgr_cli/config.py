@@ -171,6 +171,13 @@ class TrainArgs:
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
     LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the
     paper's eq. 6 as written; behaviour cloning 84.6 -> 95.2 % action accuracy on predator-prey, docs/cli.md)."""
+    nearest_allies: int | None = 4
+    """cpf-rgr / transfer: locality: each agent reasons over (relation graph) and hears (communication) only its this
+    many nearest teammates, so its cost and its view do not grow with the team (None: every teammate, the paper's
+    form; 4 changes nothing up to teams of 5)."""
+    nearest_opponents: int | None = 3
+    """cpf-rgr / transfer: locality: each agent attends to, relates, predicts and summarises only its this many
+    nearest alive opponents (None: every opponent, the paper's form; 3 changes nothing up to 3 opponents)."""
     max_cycles: int = 50
     """Episode limit in steps."""
     clock: bool = False
@@ -223,6 +230,8 @@ PAPER_PPO = dict(
     beta=0.01,
     hidden_dim=128,
     n_hops=3,
+    nearest_allies=None,
+    nearest_opponents=None,
     checkpoint_every=50,
 )
 
@@ -238,7 +247,7 @@ STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
-    "relation_residual",
+    "relation_residual", "nearest_allies", "nearest_opponents",
 )
 
 
@@ -337,6 +346,10 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     _require(args.intrinsic_sign in (-1.0, 1.0), f"--intrinsic-sign must be -1 or 1, got {args.intrinsic_sign}")
     _require(args.lstm_dim is None or args.lstm_dim >= 1, f"--lstm-dim must be >= 1, got {args.lstm_dim}")
+    _require(args.nearest_allies is None or args.nearest_allies >= 0,
+             f"--nearest-allies must be >= 0 or None, got {args.nearest_allies}")
+    _require(args.nearest_opponents is None or args.nearest_opponents >= 1,
+             f"--nearest-opponents must be >= 1 or None, got {args.nearest_opponents}")
     if args.comm_range is not None:
         _finite("comm-range", args.comm_range)
         _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")

@@ -35,6 +35,10 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
 POLICIES = {"cpf-rgr": "RGRPolicy", "transfer": "RGRPolicy", "mlp": "EntityMLPPolicy"}
 
 
+def _capped(count: int, limit: int | None) -> int:
+    return count if limit is None else min(count, limit)
+
+
 def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     """The size-independent architecture of the method (what ``load_into`` needs to match); the slot counts of
     the MLP, and of an MLP value extractor, come from the first stage."""
@@ -45,11 +49,16 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     graph_critic = own_critic in ("graph", "transfer")
     critic_slots = {}
     if own_critic == "mlp":
-        critic_slots = dict(critic_ally_slots=first_stage.n_agents - 1, critic_opponent_slots=first_stage.n_opponents)
+        # The value function sees what the policy's locality keeps (the nearest ones), no more.
+        critic_slots = dict(
+            critic_ally_slots=_capped(first_stage.n_agents - 1, args.nearest_allies),
+            critic_opponent_slots=_capped(first_stage.n_opponents, args.nearest_opponents),
+        )
     return dict(
         **critic_slots, hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
         comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
-        relation_residual=args.relation_residual,
+        relation_residual=args.relation_residual, nearest_allies=args.nearest_allies,
+        nearest_opponents=args.nearest_opponents,
         share_features_extractor=args.share_extractor,
         critic_opponent_graph=(own_critic == "graph" and args.method == "cpf-rgr") if graph_critic else None,
         critic_features="mlp" if own_critic == "mlp" else "graph",

@@ -55,6 +55,9 @@ def load_config(run_dir: Path) -> tuple[TrainArgs, str]:
             saved["critic"] = "graph" if saved.get("critic_graph", True) else "transfer"
         # Folders written before --relation-residual existed trained eq. 6 without it.
         saved.setdefault("relation_residual", False)
+        # ... and before locality existed, every teammate and opponent.
+        saved.setdefault("nearest_allies", None)
+        saved.setdefault("nearest_opponents", None)
         known = {f.name for f in dataclasses.fields(TrainArgs)}
         args = TrainArgs(**{k: v for k, v in saved.items() if k in known})
     except FileNotFoundError:

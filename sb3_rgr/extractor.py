@@ -16,6 +16,7 @@ from sb3_rgr.modules import (
     StatePredictor,
     TeamCommunication,
     mlp,
+    nearest_entities,
     neighbour_matrix,
     self_as_entity,
 )
@@ -82,6 +83,11 @@ class RGRExtractor(BaseFeaturesExtractor):
         mean over the alive opponents, :class:`~sb3_rgr.modules.OpponentMean`; an ablation)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding back to its message
         (:class:`~sb3_rgr.modules.OpponentGraphReasoning`)
+    :param nearest_allies: locality: each agent reasons over (relation graph) and hears (communication) only its
+        this many nearest present teammates (``None``: all of them, the paper's form)
+    :param nearest_opponents: locality: each agent attends to, relates, predicts and summarises only its this many
+        nearest alive opponents (``None``: all of them, the paper's form); the other slots' predictions are NaN
+        (not predicted), which the prediction loss and the intrinsic reward leave out
     """
 
     def __init__(
@@ -96,8 +102,16 @@ class RGRExtractor(BaseFeaturesExtractor):
         lstm_order: str = "nearest",
         opponent_summary: str = "lstm",
         relation_residual: bool = False,
+        nearest_allies: int | None = None,
+        nearest_opponents: int | None = None,
     ):
         layout.check_space(observation_space)
+        if nearest_allies is not None and nearest_allies < 0:
+            raise ValueError(f"nearest_allies must be >= 0 or None, got {nearest_allies}")
+        if nearest_opponents is not None and nearest_opponents < 1:
+            raise ValueError(f"nearest_opponents must be >= 1 or None, got {nearest_opponents}")
+        self.nearest_allies = nearest_allies
+        self.nearest_opponents = nearest_opponents
         if lstm_order not in LSTM_ORDERS:
             raise ValueError(f"unknown lstm_order {lstm_order!r}; choose one of {LSTM_ORDERS}")
         if opponent_summary not in OPPONENT_SUMMARIES:
@@ -144,7 +158,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         """
         :param observations: the layout's keys with ``R = B * N`` rows, teams contiguous
         :return: features ``(R, 2 d)`` and the predicted next opponent positions ``(R, M, 2)`` in each
-            agent's frame at ``t`` (``None`` without the opponent graph)
+            agent's frame at ``t`` (``None`` without the opponent graph; NaN in the slots that locality leaves out)
         """
         self_obs = observations[layout.SELF]
         allies = observations[layout.ALLIES]
@@ -152,22 +166,40 @@ class RGRExtractor(BaseFeaturesExtractor):
         opponents_mask = observations[layout.OPPONENTS_MASK]
         rows, n_allies = allies.shape[:2]
         n_agents = n_allies + 1
+        n_slots = opponents_mask.shape[1]
         check_team_rows(observations[layout.TEAM], n_agents)
         # Dead and absent rows are zeroed so that nothing downstream can depend on their content.
         opponents = _zero_absent(observations[layout.OPPONENTS], opponents_mask)
         allies = _zero_absent(allies, allies_mask)
+        # Locality: below, "the opponents" and "the teammates" are each agent's nearest ones; on a scenario no
+        # larger than the limits nothing is selected and the computation is the full one.
+        opponent_slots = None
+        if self.nearest_opponents is not None and n_slots > self.nearest_opponents:
+            opponents, opponents_mask, opponent_slots = nearest_entities(
+                opponents, opponents_mask, self.nearest_opponents
+            )
+        heard_mask = allies_mask
+        if self.nearest_allies is not None and n_allies > self.nearest_allies:
+            allies, allies_mask, ally_slots = nearest_entities(allies, allies_mask, self.nearest_allies)
+            # The communication graph: each agent hears its nearest present teammates (ally-table columns).
+            heard_mask = th.zeros_like(heard_mask).scatter(1, ally_slots, allies_mask)
 
         h_a = self.agent_graph(self_obs, opponents, opponents_mask)
         predictions = None
         if self.opponent_graph:
             agents = th.cat([self_as_entity(self_obs, self.entity_dim)[:, None], allies], dim=1)
-            agents_mask = th.cat([allies_mask.new_ones(rows, 1), allies_mask], dim=1)  # (R, N), also for N = 1
+            agents_mask = th.cat([allies_mask.new_ones(rows, 1), allies_mask], dim=1)  # (R, 1 + allies), also N = 1
             h_opp = self.relation_graph(agents, agents_mask, opponents, opponents_mask)
             predictions = self.predictor(h_opp, opponents)
+            if opponent_slots is not None:
+                predictions = predictions.new_full((rows, n_slots, predictions.shape[-1]), float("nan")).scatter(
+                    1, opponent_slots[..., None].expand_as(predictions), predictions
+                )
             # The LSTM reads the opponents nearest-first; the predictions above stay in slot order, so the
             # target of slot j at t (its position at t + 1) is still opponent j's.
             order_key = None
-            if self.lstm_order == "nearest":
+            # Selected opponents already come alive first, nearest first.
+            if self.lstm_order == "nearest" and opponent_slots is None:
                 order_key = opponents[..., 0].square() + opponents[..., 1].square()
             h_r = self.opponent_lstm(h_opp, opponents_mask, order_key)
             m = self.fusion(th.cat([h_a, h_r], dim=-1))
@@ -176,7 +208,7 @@ class RGRExtractor(BaseFeaturesExtractor):
 
         n_teams = rows // n_agents
         neighbours = neighbour_matrix(
-            allies_mask.reshape(n_teams, n_agents, n_allies),
+            heard_mask.reshape(n_teams, n_agents, n_allies),
             self_obs[:, :2].reshape(n_teams, n_agents, 2),
             self.comm_range,
         )

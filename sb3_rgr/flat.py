@@ -8,6 +8,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch.nn import functional as F
 
 from sb3_rgr import layout
+from sb3_rgr.modules import nearest_entities
 
 
 def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tensor, th.Tensor]:
@@ -18,16 +19,11 @@ def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tens
     :param slots: how many rows to keep (more than ``K``: zero rows with mask 0 are appended)
     :return: ``(R, slots, F_e)`` and ``(R, slots)``
     """
-    n_rows, n_entities, width = rows.shape
+    n_entities = rows.shape[1]
     if n_entities < slots:
         rows = F.pad(rows, (0, 0, 0, slots - n_entities))
         mask = F.pad(mask, (0, slots - n_entities))
-        n_entities = slots
-    present = mask > 0
-    key = (rows[..., 0].square() + rows[..., 1].square()).masked_fill(~present, float("inf"))
-    order = th.argsort(key, dim=1, stable=True)[:, :slots]
-    kept = th.gather(mask, 1, order)
-    picked = th.gather(rows, 1, order[..., None].expand(n_rows, slots, width))
+    picked, kept, _ = nearest_entities(rows, mask, slots)
     return picked * kept[..., None], kept
 
 

@@ -4,7 +4,9 @@
 Euclidean error of its predicted next opponent position; the reward the learner sees is
 ``r = r_ex + beta * sign * r_in``. With ``sign = -1`` (the default) accurate prediction is rewarded.
 Rows without any valid target get ``r_in = 0``. The same masked squared error, averaged over all valid
-(row, opponent) pairs of a minibatch, is the auxiliary prediction loss.
+(row, opponent) pairs of a minibatch, is the auxiliary prediction loss. A NaN prediction means "not predicted"
+(an opponent outside the agent's nearest ones, :class:`~sb3_rgr.extractor.RGRExtractor`'s locality): such a pair
+is left out as if it had no target, and no gradient reaches it.
 """
 
 from __future__ import annotations
@@ -20,22 +22,31 @@ def squared_errors(predictions: th.Tensor, targets: th.Tensor) -> th.Tensor:
     return (predictions - targets).pow(2).sum(dim=-1)
 
 
+def _masked_errors(predictions: th.Tensor, targets: th.Tensor, mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """Squared errors ``(R, M)`` that are 0 outside the valid pairs, and the validity ``(R, M)`` as a float:
+    ``mask`` and a prediction that is not NaN. The NaN slots are swapped for their targets before the
+    subtraction, so the backward pass sends them an exact zero instead of NaN."""
+    valid = (mask > 0) & ~predictions[..., 0].isnan()
+    errors = th.where(valid, squared_errors(th.where(valid[..., None], predictions, targets), targets), 0.0)
+    return errors, valid.to(errors.dtype)
+
+
 def intrinsic_reward(predictions: th.Tensor, targets: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """``r_in`` per row: masked mean over opponents of the squared error, 0 where nothing is valid.
 
-    :param predictions: ``(R, M, 2)``
+    :param predictions: ``(R, M, 2)`` (NaN: not predicted)
     :param targets: ``(R, M, 2)``
     :param mask: ``(R, M)``, 1 where the opponent is alive at ``t`` and ``t + 1``
     :return: ``(R,)``
     """
-    errors = th.where(mask > 0, squared_errors(predictions, targets), 0.0)
-    return errors.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
+    errors, valid = _masked_errors(predictions, targets, mask)
+    return errors.sum(dim=1) / valid.sum(dim=1).clamp(min=1.0)
 
 
 def prediction_loss(predictions: th.Tensor, targets: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """Auxiliary supervised loss: mean squared error over the valid (row, opponent) pairs (0 if none)."""
-    errors = th.where(mask > 0, squared_errors(predictions, targets), 0.0)
-    return errors.sum() / mask.sum().clamp(min=1.0)
+    errors, valid = _masked_errors(predictions, targets, mask)
+    return errors.sum() / valid.sum().clamp(min=1.0)
 
 
 def observations_after_step(

@@ -42,6 +42,23 @@ def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tens
     return weights / weights.sum(dim=dim, keepdim=True).clamp_min(th.finfo(scores.dtype).tiny)
 
 
+def nearest_entities(rows: th.Tensor, mask: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """The ``k`` entities nearest to the agent, present ones first, nearest first (ties in slot order).
+
+    :param rows: ``(R, K_all, F_e)`` entity rows, relative position first (``k <= K_all``)
+    :param mask: ``(R, K_all)``
+    :param k: how many rows to keep
+    :return: the kept rows ``(R, k, F_e)``, their mask ``(R, k)`` and their slots ``(R, k)`` (int64)
+    """
+    n_rows, n_entities, width = rows.shape
+    key = (rows[..., 0].square() + rows[..., 1].square()).detach().masked_fill(~(mask > 0), float("inf"))
+    slots = th.argsort(key, dim=1, stable=True)[:, :k]
+    # Whole rows picked by flat index: cheaper than an element-wise gather with the index expanded over F_e.
+    flat = slots + n_entities * th.arange(n_rows, device=rows.device)[:, None]
+    picked = rows.reshape(n_rows * n_entities, width).index_select(0, flat.reshape(-1)).view(n_rows, k, width)
+    return picked, th.gather(mask, 1, slots), slots
+
+
 def self_as_entity(self_obs: th.Tensor, entity_dim: int) -> th.Tensor:
     """The agent's own state as an entity row of its own frame: zero relative position, its velocity
     (``self[2:4]``, zeros when the self row has none), and zero in every further column (distance and

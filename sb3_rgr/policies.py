@@ -21,7 +21,7 @@ from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 
 CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order",
-                  "opponent_summary", "relation_residual")
+                  "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -140,7 +140,8 @@ class TeamPolicy(ActorCriticPolicy):
         return self.evaluate_actions_with_predictions(obs, actions)[:3]
 
     def predict_opponents(self, obs: PyTorchObs) -> th.Tensor | None:
-        """Predicted next opponent positions ``(R, M, 2)`` in each agent's frame (``None`` for TRANSFER)."""
+        """Predicted next opponent positions ``(R, M, 2)`` in each agent's frame (``None`` for TRANSFER; NaN for
+        the opponents that the extractor's locality leaves out)."""
         return self.pi_features_extractor.forward_with_predictions(self._preprocess(obs))[1]
 
 
@@ -176,11 +177,13 @@ class RGRPolicy(TeamPolicy):
     :param opponent_summary: ``"lstm"`` (the paper) or ``"mean"`` (ablation: a projected mean over the alive
         opponents instead of the LSTM)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding back to its message
+    :param nearest_allies: locality: the teammates each agent reasons over and hears, nearest first (``None``: all)
+    :param nearest_opponents: locality: the opponents each agent reasons over, nearest first (``None``: all)
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
     :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
-    :param features_extractor_kwargs: further extractor arguments (not the nine above)
+    :param features_extractor_kwargs: further extractor arguments (not the eleven above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
         predictions come from the actor's extractor
     :param optimizer_class: the optimizer
@@ -205,6 +208,8 @@ class RGRPolicy(TeamPolicy):
         lstm_order: str = "nearest",
         opponent_summary: str = "lstm",
         relation_residual: bool = False,
+        nearest_allies: int | None = None,
+        nearest_opponents: int | None = None,
         critic_opponent_graph: bool | None = None,
         critic_features: str = "graph",
         critic_ally_slots: int | None = None,
@@ -230,6 +235,8 @@ class RGRPolicy(TeamPolicy):
             lstm_order=lstm_order,
             opponent_summary=opponent_summary,
             relation_residual=relation_residual,
+            nearest_allies=nearest_allies,
+            nearest_opponents=nearest_opponents,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:

@@ -230,6 +230,9 @@ def setting_differences(points: Sequence[Point], study_steps: int) -> str:
                      else CRITIC_WORDS.get(c.get("critic", "graph"), "a value extractor of its own"))
         if c.get("relation_residual"):
             parts.append("a residual that adds each opponent's own encoding to the relation graph's output")
+        if c.get("nearest_allies") is not None or c.get("nearest_opponents") is not None:
+            parts.append(f"locality: each agent reasons over its nearest {c.get('nearest_allies')} teammates and "
+                         f"{c.get('nearest_opponents')} opponents (None: all)")
         parts.append(f"hidden size {c['hidden_dim']}, {c['n_envs']} games x {c['n_steps']} steps per update, "
                      f"{c['n_epochs']} epochs of {c['n_minibatches']} minibatches, {_lr_words(c)}, "
                      f"entropy bonus {c['ent_coef']:g} (paper: 0.01)")
