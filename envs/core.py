@@ -12,7 +12,7 @@ import numpy as np
 from sb3_rgr import layout
 
 from .config import TaskConfig
-from .physics import MOVES, integrate, pairwise_offsets
+from .physics import MOVES, integrate, pair_table
 
 
 def _states(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
@@ -58,6 +58,9 @@ class BatchedTask:
         # Flat row indices of the opponents seen by every agent in the (E * M, 4) table of opponent states.
         self._opp_rows = np.repeat(np.arange(E * M).reshape(E, 1, M), N, axis=1).ravel()
         self._catch_dist = config.agent_size + config.opponent_size
+        # Accelerations of the moves, one complex128 (x, y) item each: gathering 16-byte items is fast in numpy.
+        self._moves = (MOVES * config.agent_accel).view(np.complex128).reshape(-1)
+        self._pair_cache: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]] | None = None
 
     def seed(self, env: int, seed: int | None) -> None:
         """Give environment ``env`` a fresh generator seeded with ``seed``."""
@@ -93,21 +96,25 @@ class BatchedTask:
         cfg = self.config
         individual = cfg.reward == "individual"
         if individual:
-            phi_before = self._potential(pairwise_offsets(self.agent_pos, self.opp_pos)[2], self.alive)
+            phi_before = self._potential(self._pairs()[2], self.alive)
         # Removed opponents keep their last position but never move again.
         opp_accel = self._opponent_accel() * self.alive[..., None]
         integrate(
-            self.agent_pos, self.agent_vel, MOVES[actions] * cfg.agent_accel, dt=cfg.dt, damping=cfg.damping,
-            max_speed=cfg.agent_max_speed, wall=cfg.arena_half_size - cfg.agent_size,
+            self.agent_pos, self.agent_vel, self._moves.take(actions).view(np.float64).reshape(self.agent_pos.shape),
+            dt=cfg.dt, damping=cfg.damping, max_speed=cfg.agent_max_speed, wall=cfg.arena_half_size - cfg.agent_size,
         )
         integrate(
             self.opp_pos, self.opp_vel, opp_accel, dt=cfg.dt, damping=cfg.damping,
             max_speed=cfg.opponent_max_speed, wall=cfg.arena_half_size - cfg.opponent_size,
         )
 
-        _, _, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # (E, N, M)
-        touching = (dist < self._catch_dist) & self.alive[:, None, :]
-        caught = touching.any(axis=1)
+        dist = self._pairs()[2]  # (N, M, E), also the next step's table
+        if individual:
+            # (E, N, M) for the credit sums below, whose rounding depends on the layout.
+            touching = np.ascontiguousarray((dist < self._catch_dist).transpose(2, 0, 1)) & self.alive[:, None, :]
+        # Every opponent's nearest agent decides both its capture and the team shaping.
+        nearest = np.ascontiguousarray(dist.min(axis=0).T)  # (E, M)
+        caught = (nearest < self._catch_dist) & self.alive
         self.alive &= ~caught
         self.opp_vel[caught] = 0.0
         captures = caught.sum(axis=1)
@@ -135,7 +142,6 @@ class BatchedTask:
                 cfg.shaping_gamma * phi_after - phi_before + cfg.capture_reward * credit + outcome[:, None]
             )
         else:
-            nearest = np.where(self.alive[:, None, :], dist, np.inf).min(axis=1)  # (E, M)
             shaping = np.where(self.alive, nearest, 0.0).sum(axis=1) / np.maximum(n_alive, 1)
             team = cfg.capture_reward * captures + outcome - cfg.distance_coef * shaping
             reward = np.repeat(team[:, None], self.n_agents, axis=1)
@@ -149,10 +155,25 @@ class BatchedTask:
             "alive": n_alive,
         }
 
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`~envs.physics.pair_table` of agents to opponents at the current positions, ``(N, M, E)`` each.
+
+        The table of the end of a step is the one the next step starts from (prey steering, potentials), so it is
+        kept and reused while the positions are bitwise unchanged (resets and outside writes change them).
+        """
+        cache = self._pair_cache
+        if cache is not None and np.array_equal(cache[0], self.agent_pos) and np.array_equal(cache[1], self.opp_pos):
+            return cache[2]
+        pairs = pair_table(self.agent_pos, self.opp_pos)
+        for table in pairs:  # shared between calls, so nobody may write into it
+            table.flags.writeable = False
+        self._pair_cache = (self.agent_pos.copy(), self.opp_pos.copy(), pairs)
+        return pairs
+
     def _potential(self, dist: np.ndarray, alive: np.ndarray) -> np.ndarray:
         """``phi`` of every agent ``(E, N)``: minus ``potential_coef`` times its distance to the nearest alive
-        opponent, 0 where none is alive; ``dist`` is ``(E, N, M)``."""
-        nearest = np.where(alive[:, None, :], dist, np.inf).min(axis=2)
+        opponent, 0 where none is alive; ``dist`` is the ``(N, M, E)`` pair table."""
+        nearest = np.ascontiguousarray(np.where(alive.T, dist, np.inf).min(axis=1).T)
         return np.where(np.isfinite(nearest), -self.config.potential_coef * nearest, 0.0)
 
     def observe(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:

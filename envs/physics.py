@@ -37,16 +37,36 @@ def integrate(
     """
     vel *= 1.0 - damping
     vel += accel * dt
-    vel[...] = clip_norm(vel, max_speed)
+    # clip_norm in place, per component: broadcasting a scale over a trailing axis of 2 is slow in numpy.
+    x, y = vel[..., 0], vel[..., 1]
+    scale = np.minimum(1.0, max_speed / np.maximum(np.sqrt(x * x + y * y), 1e-12))
+    x *= scale
+    y *= scale
     pos += vel * dt
     hit = np.abs(pos) > wall
     if hit.any():
-        np.clip(pos, -wall, wall, out=pos)
+        np.minimum(pos, wall, out=pos)
+        np.maximum(pos, -wall, out=pos)
         vel[hit] = 0.0
 
 
-def pairwise_offsets(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Offsets ``b_j - a_i`` as x and y components (E, I, J) and distances (E, I, J) between (E, I, 2), (E, J, 2)."""
-    dx = b[:, None, :, 0] - a[:, :, None, 0]
-    dy = b[:, None, :, 1] - a[:, :, None, 1]
+def pair_table(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets ``b_j - a_i`` as x and y components and distances between ``a`` (E, I, 2) and ``b`` (E, J, 2).
+
+    Each is laid out ``(I, J, E)``, environments last: numpy broadcasts and reduces over ``I`` or ``J`` in long
+    contiguous runs there, while with ``(E, I, J)`` it loops over rows as short as the number of opponents.
+    """
+    ax, ay = np.ascontiguousarray(a[..., 0].T), np.ascontiguousarray(a[..., 1].T)  # (I, E)
+    bx, by = np.ascontiguousarray(b[..., 0].T), np.ascontiguousarray(b[..., 1].T)  # (J, E)
+    dx = bx[None] - ax[:, None]
+    dy = by[None] - ay[:, None]
     return dx, dy, np.sqrt(dx * dx + dy * dy)
+
+
+def sum_over_first(table: np.ndarray) -> np.ndarray:
+    """``(E, J)`` sums over ``I`` of an ``(I, J, E)`` pair table, bitwise what ``.sum(axis=1)`` of the same table
+    laid out ``(E, I, J)`` gives: numpy adds the ``I`` terms in index order there, except for a single ``J``, where
+    it sums the contiguous run pairwise; the lone-``J`` case is summed in that layout to keep its rounding."""
+    if table.shape[1] == 1:
+        return np.ascontiguousarray(table[:, 0].T).sum(axis=1)[:, None]
+    return np.ascontiguousarray(table.sum(axis=0).T)

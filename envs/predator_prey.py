@@ -6,7 +6,7 @@ import numpy as np
 
 from .config import PredatorPreyConfig
 from .core import BatchedTask
-from .physics import norm2, pairwise_offsets
+from .physics import norm2, sum_over_first
 
 
 class PredatorPreyTask(BatchedTask):
@@ -32,25 +32,33 @@ class PredatorPreyTask(BatchedTask):
         agents = np.array([a for a, _ in draws]).reshape(-1, N, 2)
         prey = np.array([p for _, p in draws]).reshape(-1, M, 2)
         # Resample crowded prey a bounded number of times; a crowded arena may leave a few close. The check runs on
-        # every environment at once; only the redraws, from each environment's own generator, go one by one.
+        # all environments still crowded at once; only the redraws, from each one's own generator, go one by one.
+        active = np.arange(len(rngs))
         for _ in range(64):
-            d = prey[:, :, None] - agents[:, None]
-            crowded = (d * d).sum(axis=-1).min(axis=2) < cfg.spawn_clearance**2  # (K, M)
+            p, a = prey[active], agents[active]
+            # Component-wise squared distances: bitwise what summing a trailing axis of 2 gives, without its cost.
+            dx = p[:, :, None, 0] - a[:, None, :, 0]
+            dy = p[:, :, None, 1] - a[:, None, :, 1]
+            crowded = (dx * dx + dy * dy).min(axis=2) < cfg.spawn_clearance**2  # (A, M)
             counts = crowded.sum(axis=1)
-            redraw = np.flatnonzero(counts)
-            if not redraw.size:
+            still = counts > 0
+            if not still.any():
                 break
+            active, crowded, counts = active[still], crowded[still], counts[still]
+            p = p[still]
             # Boolean assignment fills environments in order, matching the concatenated redraws.
-            prey[crowded] = np.concatenate([rngs[k].uniform(-lim, lim, (c, 2)) for k, c in
-                                            zip(redraw.tolist(), counts[redraw].tolist())])
+            p[crowded] = np.concatenate([rngs[k].uniform(-lim, lim, (c, 2)) for k, c in
+                                         zip(active.tolist(), counts.tolist())])
+            prey[active] = p
         return agents, prey
 
     def _opponent_accel(self) -> np.ndarray:
         cfg = self.config
-        dx, dy, dist = pairwise_offsets(self.agent_pos, self.opp_pos)  # predator -> prey, (E, N, M)
-        weight = cfg.repulsion_gain * np.clip(1.0 - dist / cfg.repulsion_range, 0.0, None)
+        dx, dy, dist = self._pairs()  # predator -> prey, (N, M, E)
+        weight = np.maximum(1.0 - dist / cfg.repulsion_range, 0.0)
+        weight *= cfg.repulsion_gain
         weight /= np.maximum(dist, 1e-9)
-        away = np.stack([(dx * weight).sum(axis=1), (dy * weight).sum(axis=1)], axis=-1)  # (E, M, 2)
+        away = np.stack([sum_over_first(dx * weight), sum_over_first(dy * weight)], axis=-1)  # (E, M, 2)
         edge = cfg.arena_half_size
         near_low = np.clip(1.0 - (self.opp_pos + edge) / cfg.wall_range, 0.0, None)
         near_high = np.clip(1.0 - (edge - self.opp_pos) / cfg.wall_range, 0.0, None)

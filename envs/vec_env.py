@@ -82,13 +82,15 @@ class NativeVecEnv(VecEnv):
         ended = np.flatnonzero(done)
         if ended.size:
             rows_idx = (ended[:, None] * N + np.arange(N)).ravel()
-            terminal = {k: v[rows_idx] for k, v in obs.items()}
-            for j, r in enumerate(rows_idx.tolist()):
-                e = r // N
+            # list() makes the per-row views in C, several times faster than indexing row by row.
+            terminal = zip(*(list(v[rows_idx]) for v in obs.values()))
+            flags = zip(np.repeat(out["truncated"][ended], N).tolist(), np.repeat(out["success"][ended], N).tolist())
+            keys = list(obs)
+            for r, values, (truncated, success) in zip(rows_idx.tolist(), terminal, flags):
                 info = infos[r]
-                info["terminal_observation"] = {k: v[j] for k, v in terminal.items()}
-                info["TimeLimit.truncated"] = bool(out["truncated"][e])
-                info["is_success"] = bool(out["success"][e])
+                info["terminal_observation"] = dict(zip(keys, values))
+                info["TimeLimit.truncated"] = truncated
+                info["is_success"] = success
             self.task.reset(ended)
             fresh = self.task.observe(ended)
             for k, v in fresh.items():

@@ -456,3 +456,106 @@ def test_batched_spawn_replays_each_generator(clearance):
         a, p = _spawn_one_by_one(cfg, rng)
         np.testing.assert_array_equal(task.agent_pos[s], a)
         np.testing.assert_array_equal(task.opp_pos[s], p)
+
+
+def _reference_step(task, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """One step of ``task`` written out directly, on copies of its state: offsets ``(E, N, M)``, the prey's
+    repulsion summed over predators with ``.sum(axis=1)``, per-entity integration, captures, both reward modes."""
+    from envs.physics import MOVES
+
+    cfg = task.config
+    pos, vel, opos, ovel = (x.copy() for x in (task.agent_pos, task.agent_vel, task.opp_pos, task.opp_vel))
+    alive = task.alive.copy()
+
+    def norm(v):
+        return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
+
+    def offsets(a, b):
+        dx, dy = b[:, None, :, 0] - a[:, :, None, 0], b[:, None, :, 1] - a[:, :, None, 1]
+        return dx, dy, np.sqrt(dx * dx + dy * dy)
+
+    def potential(dist, alive):
+        nearest = np.where(alive[:, None, :], dist, np.inf).min(axis=2)
+        return np.where(np.isfinite(nearest), -cfg.potential_coef * nearest, 0.0)
+
+    def integrate(p, v, accel, max_speed, wall):
+        v *= 1.0 - cfg.damping
+        v += accel * cfg.dt
+        v[...] = v * np.minimum(1.0, max_speed / np.maximum(norm(v), 1e-12))[..., None]
+        p += v * cfg.dt
+        hit = np.abs(p) > wall
+        np.clip(p, -wall, wall, out=p)
+        v[hit] = 0.0
+
+    if isinstance(task, PredatorPreyTask):
+        dx, dy, dist = offsets(pos, opos)
+        weight = cfg.repulsion_gain * np.clip(1.0 - dist / cfg.repulsion_range, 0.0, None)
+        weight /= np.maximum(dist, 1e-9)
+        away = np.stack([(dx * weight).sum(axis=1), (dy * weight).sum(axis=1)], axis=-1)
+        edge = cfg.arena_half_size
+        near_low = np.clip(1.0 - (opos + edge) / cfg.wall_range, 0.0, None)
+        near_high = np.clip(1.0 - (edge - opos) / cfg.wall_range, 0.0, None)
+        force = away + cfg.wall_gain * (near_low - near_high)
+        opp_accel = force * (cfg.opponent_accel / np.maximum(norm(force), 1.0))[..., None]
+    else:
+        opp_accel = task._opponent_accel()  # the Velocity Obstacle planner, tested on its own
+    phi_before = potential(offsets(pos, opos)[2], alive)
+    integrate(pos, vel, MOVES[actions] * cfg.agent_accel, cfg.agent_max_speed, cfg.arena_half_size - cfg.agent_size)
+    integrate(opos, ovel, opp_accel * alive[..., None], cfg.opponent_max_speed,
+              cfg.arena_half_size - cfg.opponent_size)
+    dist = offsets(pos, opos)[2]
+    touching = (dist < cfg.agent_size + cfg.opponent_size) & alive[:, None, :]
+    caught = touching.any(axis=1)
+    alive &= ~caught
+    ovel[caught] = 0.0
+    n_alive = alive.sum(axis=1)
+    failure = np.zeros(task.n_envs, bool)
+    if isinstance(task, DefenderAttackerTask):
+        failure = ((norm(opos) < cfg.base_radius + cfg.opponent_size) & alive).any(axis=1)
+    success = (n_alive == 0) & ~failure
+    outcome = cfg.success_reward * success - task._failure_penalty() * failure
+    if cfg.reward == "individual":
+        phi_after = np.where((success | failure)[:, None], 0.0, potential(dist, alive))
+        credit = (touching / np.maximum(touching.sum(axis=1, keepdims=True), 1)).sum(axis=2)
+        reward = cfg.shaping_gamma * phi_after - phi_before + cfg.capture_reward * credit + outcome[:, None]
+    else:
+        nearest = np.where(alive[:, None, :], dist, np.inf).min(axis=1)
+        shaping = np.where(alive, nearest, 0.0).sum(axis=1) / np.maximum(n_alive, 1)
+        team = cfg.capture_reward * caught.sum(axis=1) + outcome - cfg.distance_coef * shaping
+        reward = np.repeat(team[:, None], task.n_agents, axis=1)
+    return {"agent_pos": pos, "agent_vel": vel, "opp_pos": opos, "opp_vel": ovel, "alive": alive,
+            "reward": reward.astype(np.float32), "success": success, "failure": failure}
+
+
+@pytest.mark.parametrize(
+    "name,n,m,reward",
+    [
+        ("predator-prey", 1, 1, "individual"),
+        ("predator-prey", 10, 1, "team"),  # a lone prey: numpy sums that column differently
+        ("predator-prey", 10, 1, "individual"),
+        ("predator-prey", 5, 2, "team"),
+        ("predator-prey", 20, 6, "individual"),
+        ("predator-prey", 3, 9, "individual"),
+        ("defender-attacker", 10, 15, "team"),
+        ("defender-attacker", 4, 3, "individual"),
+    ],
+)
+def test_step_is_bitwise_the_direct_formulas(name, n, m, reward):
+    """The batched step (pair tables laid out environments-last, reused across steps) moves, removes and
+    rewards bitwise as the formulas written out directly do."""
+    # Predator-prey with far-reaching repulsion and crowded starts, so that many terms and captures count.
+    options = {"repulsion_range": 2.5, "spawn_clearance": 0.1} if name == "predator-prey" else {}
+    venv = envs.make_vec_env(name, 6, n, m, seed=2, monitor=False, max_cycles=1000, reward=reward, **options)
+    task = venv.task
+    venv.reset()
+    rng = np.random.default_rng(3)
+    for t in range(30):
+        if t == 10:  # an outside write between steps: the next step must see it
+            task.agent_pos[0, 0] = task.opp_pos[0, 0] + 0.05
+        actions = rng.integers(5, size=(6, n))
+        expected = _reference_step(task, actions)
+        out = task.step(actions)
+        for key in ("agent_pos", "agent_vel", "opp_pos", "opp_vel", "alive"):
+            np.testing.assert_array_equal(getattr(task, key), expected[key], err_msg=f"{key} at step {t}")
+        for key in ("reward", "success", "failure"):
+            np.testing.assert_array_equal(out[key], expected[key], err_msg=f"{key} at step {t}")
