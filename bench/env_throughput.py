@@ -2,7 +2,9 @@
 
 Prints env-steps/s (games stepped per second) and agent-steps/s (VecEnv rows per second) for each backend,
 scenario and number of environments, all measured in this run with one process, then the targets as ratios
-against the baseline measured here.
+against the baseline measured here. The cost ratio of a native pp 20v6 game-step to a 5v2 one at 128 envs is
+measured apart, the two scenarios alternating over several short windows (median of each), so that load from
+other processes on the machine falls on both alike.
 
     python bench/env_throughput.py            # full table (about a minute)
     python bench/env_throughput.py --quick    # shorter timing windows
@@ -56,6 +58,21 @@ def measure(venv, n_envs: int, agents_per_env: int, seconds: float) -> tuple[flo
     return env_steps, env_steps * agents_per_env
 
 
+def paired_cost_ratio(seconds: float, rounds: int = 7) -> tuple[float, float, float]:
+    """Native pp 5v2 and 20v6 at 128 envs stepped in alternation; return (5v2 env-steps/s, 20v6 env-steps/s,
+    cost ratio of a 20v6 env-step to a 5v2 one), each rate the median over ``rounds`` windows."""
+    venvs = {}
+    for n, m in ((5, 2), (20, 6)):
+        venvs[n, m] = envs.make_vec_env("predator-prey", 128, n, m, seed=0, monitor=False)
+        venvs[n, m].reset()
+    rates = {key: [] for key in venvs}
+    for _ in range(rounds):
+        for key, venv in venvs.items():
+            rates[key].append(measure(venv, 128, key[0], seconds / rounds)[0])
+    small, large = (float(np.median(rates[key])) for key in venvs)
+    return small, large, small / large
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter timing windows")
@@ -71,6 +88,7 @@ def main() -> None:
                 venv = envs.make_vec_env(task, n_envs, n, m, seed=0, backend=backend, monitor=False)
                 venv.reset()
                 results[(backend, f"{task} {n}v{m}", n_envs)] = measure(venv, n_envs, n, seconds)
+    small, large, ratio = paired_cost_ratio(4 * seconds)
     print(f"machine: {describe()}")
     print("| backend | scenario | envs | env-steps/s | agent-steps/s |")
     print("|---|---|---:|---:|---:|")
@@ -78,13 +96,14 @@ def main() -> None:
         rows.append((backend, scenario, n_envs))
         print(f"| {backend} | {scenario} | {n_envs} | {es:,.0f} | {ags:,.0f} |")
     base = results[("mpe2", "simple_tag 3v1", 128)][0]
-    small = results[("native", "predator-prey 5v2", 128)][0]
-    large = results[("native", "predator-prey 20v6", 128)][0]
     ss_small = results[("supersuit", "predator-prey 5v2", 128)][0]
     print()
     print(f"baseline mpe2 simple_tag via SuperSuit, 128 envs: {base:,.0f} env-steps/s")
-    print(f"native pp 5v2 / baseline at 128 envs: {small / base:.0f}x (target >= 100x)")
-    print(f"cost of a pp 20v6 env-step / a pp 5v2 env-step at 128 envs: {small / large:.2f}x (target <= 4x)")
+    print(f"native pp 5v2 / baseline at 128 envs: {small / base:.0f}x (target >= 100x; 5v2 median of the paired runs)")
+    print(
+        f"cost of a pp 20v6 env-step / a pp 5v2 env-step at 128 envs: {ratio:.2f}x (target <= 4x; paired runs, "
+        f"medians {small:,.0f} and {large:,.0f} env-steps/s)"
+    )
     print(f"SuperSuit backend pp 5v2 / baseline at 128 envs: {ss_small / base:.2f}x (target >= 1x)")
 
 

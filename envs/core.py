@@ -16,11 +16,13 @@ from .physics import MOVES, integrate, pair_table
 
 
 def _states(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-    """Float32 rows ``(E * K, 4)`` of positions and velocities ``(E, K, 2)``."""
-    out = np.empty((*pos.shape[:-1], 4), np.float32)
-    out[..., :2] = pos
-    out[..., 2:] = vel
-    return out.reshape(-1, 4)
+    """Float32 rows ``(E * K, 4)`` of float64 positions and velocities ``(E, K, 2)``."""
+    out = np.empty((pos.shape[0] * pos.shape[1], 4), np.float32)
+    # (x, y) pairs as complex items: a cast copy of E * K items rather than of E * K trailing axes of 2.
+    pairs = out.view(np.complex64)
+    pairs[:, 0] = np.ascontiguousarray(pos).view(np.complex128).reshape(-1)
+    pairs[:, 1] = np.ascontiguousarray(vel).view(np.complex128).reshape(-1)
+    return out
 
 
 class BatchedTask:
