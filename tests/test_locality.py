@@ -136,3 +136,21 @@ def test_unpredicted_slots_are_left_out_of_the_loss_and_the_reward():
     th.testing.assert_close(loss, th.tensor(14.0 / 3))
     loss.backward()
     assert bool(predictions.grad.isfinite().all()) and float(predictions.grad[0, 1].abs().sum()) == 0.0
+
+
+def test_rgrppo_trains_with_unpredicted_slots_and_logs_finite_losses():
+    """A 6v4 team keeping its nearest 2 opponents: the rollout's intrinsic reward and the update's prediction loss
+    see NaN slots and stay finite; the saved model keeps its locality."""
+    from envs import make_vec_env
+    from sb3_rgr import RGRPPO
+
+    env = make_vec_env("predator-prey", 2, n_agents=6, n_opponents=4, seed=0)
+    model = RGRPPO("RGRPolicy", env, n_steps=8, batch_size=24, n_epochs=1, seed=0, device="cpu",
+                   policy_kwargs=dict(hidden_dim=8, nearest_allies=2, nearest_opponents=2))
+    model.learn(2 * 8 * env.num_envs)
+    logged = model.logger.name_to_value
+    for key in ("train/pred_loss", "train/loss"):
+        assert key in logged and th.isfinite(th.tensor(logged[key])), key
+    assert bool(th.isfinite(th.as_tensor(model.rollout_buffer.rewards)).all())  # the intrinsic term included
+    assert all(bool(p.isfinite().all()) for p in model.policy.parameters())
+    assert model.policy.extractor_sizes["nearest_opponents"] == 2

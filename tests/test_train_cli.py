@@ -69,6 +69,8 @@ def test_help_lists_every_option():
     (["--shaping-gamma", "1.5"], "--shaping-gamma must be in [0, 1], got 1.5"),
     (["--lr-decay-from", "1"], "--lr-decay-from must be in [0, 1), got 1.0"),
     (["--critic", "gnn"], "invalid choice 'gnn' for argument '--critic'"),
+    (["--nearest-opponents", "0"], "--nearest-opponents must be >= 1 or None, got 0"),
+    (["--nearest-allies", "-1"], "--nearest-allies must be >= 0 or None, got -1"),
 ])
 def test_bad_values_exit_with_one_line(args, reason):
     result = train(*args)
