@@ -81,9 +81,12 @@ class NativeVecEnv(VecEnv):
         infos = [info.copy() for info in games for _ in range(N)]
         ended = np.flatnonzero(done)
         if ended.size:
+            every = ended.size == self.n_envs  # common: episodes started together time out together
             rows_idx = (ended[:, None] * N + np.arange(N)).ravel()
+            # Every game ended: the observation itself becomes the terminal one and a fresh one is returned.
+            last = obs if every else {k: v[rows_idx] for k, v in obs.items()}
             # list() makes the per-row views in C, several times faster than indexing row by row.
-            terminal = zip(*(list(v[rows_idx]) for v in obs.values()))
+            terminal = zip(*(list(v) for v in last.values()))
             flags = zip(np.repeat(out["truncated"][ended], N).tolist(), np.repeat(out["success"][ended], N).tolist())
             keys = list(obs)
             for r, values, (truncated, success) in zip(rows_idx.tolist(), terminal, flags):
@@ -92,9 +95,11 @@ class NativeVecEnv(VecEnv):
                 info["TimeLimit.truncated"] = truncated
                 info["is_success"] = success
             self.task.reset(ended)
-            fresh = self.task.observe(ended)
-            for k, v in fresh.items():
-                obs[k][rows_idx] = v
+            if every:
+                obs = self.task.observe()
+            else:
+                for k, v in self.task.observe(ended).items():
+                    obs[k][rows_idx] = v
         return obs, out["reward"].reshape(-1), np.repeat(done, N), infos
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
