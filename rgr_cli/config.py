@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+from sb3_rgr import recipes
+
 from .errors import CLIError
 
 Task = Literal["predator-prey", "defender-attacker"]
@@ -21,19 +23,22 @@ Method = Literal["cpf-rgr", "transfer", "mlp"]
 Reward = Literal["team", "individual"]
 PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker"]
 
-TASK_NAMES: tuple[str, ...] = ("predator-prey", "defender-attacker")
+TASK_NAMES: tuple[str, ...] = recipes.TASKS
 REWARD_NAMES: tuple[str, ...] = ("team", "individual")
 # Measured with pilot runs (docs/cli.md): per-agent credit pays in predator-prey, the team reward in defender-attacker.
-TASK_REWARDS = {"predator-prey": "individual", "defender-attacker": "team"}
-METHOD_NAMES: tuple[str, ...] = ("cpf-rgr", "transfer", "mlp")
+TASK_REWARDS = recipes.TASK_REWARDS
+METHOD_NAMES: tuple[str, ...] = recipes.METHODS
 METHOD_LABELS = {
     "cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "mlp": "MLP", "greedy": "Greedy (scripted)", "random": "Random",
 }
-DEFAULT_SIZES = {"predator-prey": (5, 2), "defender-attacker": (2, 3)}
+DEFAULT_SIZES = recipes.DEFAULT_SIZES
 PAPER_CURRICULA = {
     "predator-prey": "5v2,7v3,10v4,15v5,20v6",
     "defender-attacker": "2v3,3v5,5v8,7v10,10v15",
 }
+
+# train.py's defaults: the library's tuned recipe (sb3_rgr.recipes), so the CLI and a recipe cannot drift apart.
+_TUNED = recipes.TUNED
 
 
 @dataclass(frozen=True)
@@ -85,16 +90,16 @@ class TrainArgs:
     """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
-    total_timesteps: int | None = 2_000_000
+    total_timesteps: int | None = recipes.ENV_STEPS
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
     """PPO updates (rollouts of --n-envs x --n-steps) per curriculum stage, used when --total-timesteps is None."""
     stage_until_success: float | None = None
     """End a stage early once the rolling success rate (last 100 episodes) reaches this fraction, e.g. 0.95."""
-    n_envs: int = 32
+    n_envs: int = _TUNED.n_envs
     """Parallel games; the VecEnv has --n-envs x team-size rows."""
-    n_steps: int = 64
+    n_steps: int = _TUNED.n_steps
     """Steps per game in one rollout; one PPO update uses --n-envs x --n-steps environment steps."""
     seed: int = 0
     """Seed of the model and of the environments."""
@@ -115,70 +120,70 @@ class TrainArgs:
     resume: bool = False
     """Continue the run in --run-dir (or the newest matching run under runs/) from its newest good checkpoint."""
 
-    learning_rate: float = 1e-3
+    learning_rate: float = _TUNED.learning_rate
     """Adam learning rate."""
-    lr_schedule: Literal["constant", "linear"] = "linear"
+    lr_schedule: Literal["constant", "linear"] = _TUNED.lr_schedule
     """constant: --learning-rate throughout; linear: --learning-rate until --lr-decay-from, then linearly down
     towards 0 at the end of each curriculum stage."""
-    lr_decay_from: float = 0.5
+    lr_decay_from: float = _TUNED.lr_decay_from
     """With --lr-schedule linear: the fraction f0 of each stage's budget where the decay starts; the update that
     starts at fraction f >= f0 uses (1 - f) / (1 - f0) x --learning-rate (0: decay from the first update)."""
-    n_minibatches: int = 16
+    n_minibatches: int = _TUNED.n_minibatches
     """Minibatches per PPO epoch; a minibatch holds whole teams, so its size in rows follows the team size."""
-    n_epochs: int = 4
+    n_epochs: int = _TUNED.n_epochs
     """PPO epochs per update."""
-    gamma: float = 0.99
+    gamma: float = _TUNED.gamma
     """Discount factor."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = _TUNED.gae_lambda
     """GAE lambda."""
-    clip_range: float = 0.2
+    clip_range: float = _TUNED.clip_range
     """PPO clipping range."""
-    ent_coef: float = 0.003
+    ent_coef: float = _TUNED.ent_coef
     """Entropy coefficient (paper: 0.01; 0.003 measured 2-3 points higher at this budget, docs/cli.md)."""
-    vf_coef: float = 0.5
+    vf_coef: float = _TUNED.vf_coef
     """Value loss coefficient (paper: 0.5)."""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = _TUNED.max_grad_norm
     """Gradient clipping norm."""
-    pred_coef: float = 1.0
+    pred_coef: float = _TUNED.pred_coef
     """Coefficient of the auxiliary opponent-state prediction loss (cpf-rgr only)."""
-    beta: float = 0.01
+    beta: float = _TUNED.beta
     """Weight of the intrinsic prediction reward (paper: 0.01; cpf-rgr only)."""
-    intrinsic_sign: float = -1.0
+    intrinsic_sign: float = _TUNED.intrinsic_sign
     """Sign of the intrinsic reward: -1 rewards accurate prediction, +1 rewards surprise (cpf-rgr only)."""
-    hidden_dim: int = 64
+    hidden_dim: int = _TUNED.hidden_dim
     """Width of the entity encoders, attention and heads (mlp: width of its two hidden layers)."""
-    lstm_dim: int | None = None
+    lstm_dim: int | None = _TUNED.lstm_dim
     """State size of the opponent LSTM (cpf-rgr only; None: hidden-dim // 2)."""
-    n_heads: int = 1
+    n_heads: int = _TUNED.n_heads
     """Attention heads of the communication transformer."""
-    n_hops: int = 3
+    n_hops: int = _TUNED.n_hops
     """Communication hops K (paper: 3)."""
-    comm_range: float | None = None
+    comm_range: float | None = _TUNED.comm_range
     """Agents farther apart than this do not communicate (None: everyone talks to everyone)."""
-    share_extractor: bool = False
+    share_extractor: bool = _TUNED.share_extractor
     """One features extractor for the policy and the value function (cpf-rgr / transfer). Off by default: with its
     own extractor the value function stops competing with the policy for one representation (pilot runs: SR 27 % vs
     2 % on predator-prey and 31 % vs 2 % on defender-attacker at 0.3M env steps); see --critic."""
-    critic: Literal["graph", "transfer", "mlp"] = "mlp"
+    critic: Literal["graph", "transfer", "mlp"] = _TUNED.critic
     """cpf-rgr / transfer with their own value extractor: what that extractor is. graph: the policy's architecture
     (own weights); transfer: without the opponent graph (cpf-rgr: a TRANSFER-sized critic); mlp: the MLP baseline's
     nearest-first flat rows through one layer (the default: it learned faster per sample than a graph critic in
     3-seed pilots, at 0.6x its compute per update; docs/cli.md)."""
-    opponent_summary: Literal["lstm", "mean"] = "lstm"
+    opponent_summary: Literal["lstm", "mean"] = _TUNED.opponent_summary
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
-    relation_residual: bool = True
+    relation_residual: bool = _TUNED.relation_residual
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
     LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the
     paper's eq. 6 as written; behaviour cloning 84.6 -> 95.2 % action accuracy on predator-prey, docs/cli.md)."""
-    nearest_allies: int | None = 4
+    nearest_allies: int | None = _TUNED.nearest_allies
     """cpf-rgr / transfer: locality: each agent reasons over (relation graph) and hears (communication) only its this
     many nearest teammates, so its cost and its view do not grow with the team (None: every teammate, the paper's
     form; 4 changes nothing up to teams of 5)."""
-    nearest_opponents: int | None = 3
+    nearest_opponents: int | None = _TUNED.nearest_opponents
     """cpf-rgr / transfer: locality: each agent attends to, relates, predicts and summarises only its this many
     nearest alive opponents (None: every opponent, the paper's form; 3 changes nothing up to 3 opponents)."""
-    max_cycles: int = 50
+    max_cycles: int = _TUNED.max_cycles
     """Episode limit in steps."""
     clock: bool = False
     """Time-aware episodes: every agent's self row carries the fraction of the episode left, and the limit ends an
@@ -267,9 +272,10 @@ def reward_of(args: TrainArgs) -> str:
 
 
 def learning_rate_at(args: TrainArgs, stage_fraction: float) -> float:
-    """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of its stage's budget."""
+    """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of its stage's budget: the
+    library's :class:`~sb3_rgr.recipes.HeldThenLinear` at the progress remaining ``1 - stage_fraction``."""
     if args.lr_schedule == "linear":
-        return args.learning_rate * min(1.0, (1.0 - stage_fraction) / (1.0 - args.lr_decay_from))
+        return recipes.HeldThenLinear(args.learning_rate, args.lr_decay_from)(1.0 - stage_fraction)
     return args.learning_rate
 
 

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from pathlib import Path
+
+from sb3_rgr import recipes
 
 from .config import Scenario, TrainArgs, stages_of
 from .errors import CLIError
 
-EPISODE_WINDOW = 100
+EPISODE_WINDOW = recipes.EPISODE_WINDOW
 """Episodes in the rolling success rate / return / length that training logs."""
 
 
@@ -32,44 +34,24 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
         raise CLIError(f"cannot build {task} {scenario}: {exc}") from None
 
 
-POLICIES = {"cpf-rgr": "RGRPolicy", "transfer": "RGRPolicy", "mlp": "EntityMLPPolicy"}
+POLICIES = recipes.POLICIES
 
 
-def _capped(count: int, limit: int | None) -> int:
-    return count if limit is None else min(count, limit)
+def settings_of(args: TrainArgs) -> recipes.Settings:
+    """The recipe settings of a run: the library's :class:`~sb3_rgr.recipes.Settings` read from its options (which
+    take their defaults from :data:`~sb3_rgr.recipes.TUNED`)."""
+    return recipes.Settings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)})
 
 
 def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     """The size-independent architecture of the method (what ``load_into`` needs to match); the slot counts of
-    the MLP, and of an MLP value extractor, come from the first stage."""
-    if args.method == "mlp":
-        return dict(net_arch=[args.hidden_dim, args.hidden_dim], ally_slots=first_stage.n_agents - 1,
-                    opponent_slots=first_stage.n_opponents)
-    own_critic = None if args.share_extractor else args.critic
-    graph_critic = own_critic in ("graph", "transfer")
-    critic_slots = {}
-    if own_critic == "mlp":
-        # The value function sees what the policy's locality keeps (the nearest ones), no more.
-        critic_slots = dict(
-            critic_ally_slots=_capped(first_stage.n_agents - 1, args.nearest_allies),
-            critic_opponent_slots=_capped(first_stage.n_opponents, args.nearest_opponents),
-        )
-    return dict(
-        **critic_slots, hidden_dim=args.hidden_dim, lstm_dim=args.lstm_dim, n_heads=args.n_heads, n_hops=args.n_hops,
-        comm_range=args.comm_range, opponent_graph=args.method == "cpf-rgr", opponent_summary=args.opponent_summary,
-        relation_residual=args.relation_residual, nearest_allies=args.nearest_allies,
-        nearest_opponents=args.nearest_opponents,
-        share_features_extractor=args.share_extractor,
-        critic_opponent_graph=(own_critic == "graph" and args.method == "cpf-rgr") if graph_critic else None,
-        critic_features="mlp" if own_critic == "mlp" else "graph",
-    )
+    the MLP, and of an MLP value extractor, come from the first stage (:func:`sb3_rgr.recipes.policy_kwargs`)."""
+    return recipes.policy_kwargs(args.method, first_stage.n_agents, first_stage.n_opponents, settings_of(args))
 
 
 def batch_size(args: TrainArgs, n_agents: int) -> int:
     """Minibatch size in agent rows: the rollout's teams split into ``n_minibatches``, rounded up."""
-    teams = args.n_envs * args.n_steps
-    # SB3's PPO refuses a minibatch of one row: one team of one agent.
-    return max(math.ceil(teams / args.n_minibatches) * n_agents, 2)
+    return recipes.team_batch_size(settings_of(args), n_agents)
 
 
 def resolve_device(device: str) -> str:
@@ -86,15 +68,12 @@ def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str
     """A fresh RGRPPO for ``env`` with the run's PPO and architecture options."""
     from sb3_rgr import RGRPPO
 
+    # The recipe's PPO settings for this stage's team (SB3's episode windows count rows: N per episode); the learning
+    # rate is set per update by the trainer (config.learning_rate_at), the slot counts come from the first stage.
     return RGRPPO(
-        POLICIES[args.method], env, learning_rate=args.learning_rate, n_steps=args.n_steps,
-        batch_size=batch_size(args, scenario.n_agents), n_epochs=args.n_epochs, gamma=args.gamma,
-        gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
-        max_grad_norm=args.max_grad_norm, pred_coef=args.pred_coef, beta=args.beta,
-        intrinsic_sign=args.intrinsic_sign, policy_kwargs=policy_kwargs(args, stages_of(args)[0]), seed=seed,
-        device=device, verbose=0,
-        # SB3 fills its episode windows per VecEnv row; N rows per episode make this a 100-episode window.
-        stats_window_size=EPISODE_WINDOW * scenario.n_agents,
+        POLICIES[args.method], env, learning_rate=args.learning_rate,
+        **recipes.ppo_kwargs(settings_of(args), scenario.n_agents),
+        policy_kwargs=policy_kwargs(args, stages_of(args)[0]), seed=seed, device=device, verbose=0,
     )
 
 

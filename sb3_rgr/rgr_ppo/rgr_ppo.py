@@ -55,9 +55,15 @@ class RGRPPO(PPO):
     """PPO with team-grouped minibatches, the auxiliary opponent-prediction loss and the intrinsic reward.
 
     The env must be a VecEnv whose rows are team-contiguous agents with :mod:`sb3_rgr.layout`
-    observations (SuperSuit's PettingZoo conversion, or ``envs.make_vec_env``). Defaults follow the
-    paper (``vf_coef=0.5``, ``ent_coef=0.01``, ``n_steps=128``) and TRANSFER's code where the paper is
-    silent (lr 1e-4, 4 epochs, 32 minibatches, GAE 0.95, clip 0.2, max grad norm 0.5).
+    observations (SuperSuit's PettingZoo conversion, or ``envs.make_vec_env``). The class defaults are the
+    paper's (``vf_coef=0.5``, ``ent_coef=0.01``, ``n_steps=128``), with TRANSFER's code where the paper is
+    silent (lr 1e-4, 4 epochs, 32 minibatches, GAE 0.95, clip 0.2, max grad norm 0.5); at a CPU budget they
+    learn little (``RGRPPO("RGRPolicy", venv)``: SR 7.9 % on predator-prey 5v2 after 1M agent-steps). The tuned
+    settings, the ones ``train.py`` uses, are :mod:`sb3_rgr.recipes`::
+
+        recipe = recipes.get("predator-prey", "cpf-rgr", n_agents=5, n_opponents=2)
+        model = RGRPPO(recipe.policy, envs.make_vec_env(recipe.task, **recipe.env_kwargs), **recipe.model_kwargs)
+        model.learn(recipe.total_timesteps)
 
     :param policy: ``"RGRPolicy"`` (CPF-RGR / TRANSFER), ``"EntityMLPPolicy"`` (the MLP baseline) or a
         :class:`~sb3_rgr.policies.TeamPolicy` subclass

@@ -1,0 +1,316 @@
+"""The tuned training recipe of every task and method: what ``python train.py`` trains, for your own SB3 code.
+
+:class:`~sb3_rgr.rgr_ppo.RGRPPO`'s class defaults are the paper's (lr 1e-4 constant, entropy 0.01, 128 x 128
+rollouts, hidden 32, one shared extractor). They learn little at a CPU budget: ``RGRPPO("RGRPolicy", venv)`` reached
+SR 7.9 % on predator-prey 5v2 after 1M agent-steps. The settings below are the ones ``train.py`` uses by default,
+tuned on this project's two tasks (README, docs/cli.md)::
+
+    import envs
+    from sb3_rgr import RGRPPO, recipes
+
+    recipe = recipes.get("predator-prey", "cpf-rgr", n_agents=5, n_opponents=2)
+    venv = envs.make_vec_env(recipe.task, **recipe.env_kwargs, seed=0)
+    model = RGRPPO(recipe.policy, venv, **recipe.model_kwargs, seed=0)
+    model.learn(recipe.total_timesteps)
+
+This module is the one table both use: ``rgr_cli``'s ``TrainArgs`` takes its defaults from :data:`TUNED`,
+:data:`ENV_STEPS`, :data:`TASK_REWARDS` and :data:`DEFAULT_SIZES`, and builds its models with
+:func:`policy_kwargs` and :func:`ppo_kwargs`, so train.py and a recipe cannot drift apart. It imports neither
+torch nor SB3 (train.py reads it before parsing its command line).
+
+**The learning rate.** train.py runs each curriculum stage as one PPO update per ``model.learn`` call and sets the
+rate of the update that starts at the fraction ``f`` of its stage's budget to ``lr * min(1, (1 - f) / (1 - f0))``
+(held until ``f0 = lr_decay_from``, then linearly down towards 0). A plain ``model.learn(total)`` calls SB3's
+schedule with ``progress_remaining = 1 - num_timesteps / total`` *after* each rollout, one rollout later than the
+update's start. :class:`HeldThenLinear` adds that rollout back (``lead``), so ``model.learn(recipe.total_timesteps)``
+on the recipe's env gives every update the rate train.py gives it for a one-stage run with the same budget. One
+difference stays: train.py ends a stage exactly on its budget with a shorter last rollout, while SB3 always collects
+whole rollouts (2M env steps are 976 rollouts of 32 x 64 and a part; ``learn`` collects 977 full ones, the last one
+at the rate train.py's short one gets). A curriculum is one recipe (and one ``learn`` call) per stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+TASKS: tuple[str, ...] = ("predator-prey", "defender-attacker")
+METHODS: tuple[str, ...] = ("cpf-rgr", "transfer", "mlp")
+POLICIES: dict[str, str] = {"cpf-rgr": "RGRPolicy", "transfer": "RGRPolicy", "mlp": "EntityMLPPolicy"}
+"""The ``RGRPPO`` policy alias of each method (TRANSFER is ``RGRPolicy`` with ``opponent_graph=False``)."""
+TASK_REWARDS: dict[str, str] = {"predator-prey": "individual", "defender-attacker": "team"}
+"""The training reward mode of each task (``envs.make_vec_env(..., reward=...)``), measured with pilot runs
+(docs/cli.md): per-agent credit pays in predator-prey, the team reward in defender-attacker."""
+DEFAULT_SIZES: dict[str, tuple[int, int]] = {"predator-prey": (5, 2), "defender-attacker": (2, 3)}
+"""The training scenario ``(N agents, M opponents)`` of each task when none is given."""
+ENV_STEPS: int = 2_000_000
+"""The budget of every task and method in environment steps (one step of one game; SB3 counts ``N`` rows per
+game step)."""
+EPISODE_WINDOW: int = 100
+"""Episodes in SB3's rolling episode statistics (``stats_window_size`` counts rows, ``N`` per episode)."""
+
+
+def _check_choice(kind: str, value: Any, choices: tuple[Any, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"unknown {kind} {value!r}; choose one of {choices}")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The tuned settings shared by every task and method, named as train.py's options (``--n-envs`` is
+    ``n_envs``, ...); :data:`TUNED` holds the values, ``dataclasses.replace(TUNED, ...)`` or :func:`get`'s
+    keyword arguments change some.
+
+    :param n_envs: parallel games (the VecEnv has ``n_envs * N`` rows)
+    :param n_steps: steps per game in one rollout
+    :param learning_rate: Adam's learning rate (the held one with ``lr_schedule="linear"``)
+    :param lr_schedule: ``"linear"``: held until ``lr_decay_from``, then linearly down to 0 (:class:`HeldThenLinear`);
+        ``"constant"``: ``learning_rate`` throughout
+    :param lr_decay_from: the fraction of the budget where the decay starts
+    :param n_minibatches: minibatches per epoch; a minibatch holds whole teams (:func:`team_batch_size`)
+    :param n_epochs: PPO epochs per update
+    :param gamma: discount factor (also the individual reward's shaping discount, :attr:`Recipe.env_kwargs`)
+    :param gae_lambda: GAE lambda
+    :param clip_range: PPO clipping range
+    :param ent_coef: entropy coefficient (the paper's 0.01 measured 2-3 points lower at this budget)
+    :param vf_coef: value loss coefficient
+    :param max_grad_norm: gradient clipping norm
+    :param pred_coef: weight of the auxiliary opponent-prediction loss (CPF-RGR)
+    :param beta: weight of the intrinsic prediction reward (CPF-RGR)
+    :param intrinsic_sign: -1 rewards accurate prediction, +1 rewards surprise
+    :param hidden_dim: width of the entity encoders, attention and heads (MLP: of its two hidden layers)
+    :param lstm_dim: state size of the opponent LSTM (``None``: ``hidden_dim // 2``)
+    :param n_heads: attention heads of the communication transformer
+    :param n_hops: communication hops K
+    :param comm_range: agents farther apart do not communicate (``None``: everyone talks to everyone)
+    :param share_extractor: one features extractor for the policy and the value function (CPF-RGR / TRANSFER)
+    :param critic: the value function's own extractor: ``"mlp"`` (nearest-first flat rows through one layer),
+        ``"graph"`` (the policy's architecture) or ``"transfer"`` (without the opponent graph)
+    :param opponent_summary: ``"lstm"`` (the paper's, over the opponents nearest first) or ``"mean"``
+    :param relation_residual: the opponent relation graph adds each opponent's own encoding to its message
+    :param nearest_allies: locality: each agent reasons over and hears only this many nearest teammates
+        (``None``: every teammate, the paper's form); it also caps the MLP critic's teammate slots
+    :param nearest_opponents: locality: each agent attends to only this many nearest alive opponents (``None``:
+        every opponent); it also caps the MLP critic's opponent slots
+    :param max_cycles: episode limit in steps
+    """
+
+    n_envs: int = 32
+    n_steps: int = 64
+    learning_rate: float = 1e-3
+    lr_schedule: Literal["constant", "linear"] = "linear"
+    lr_decay_from: float = 0.5
+    n_minibatches: int = 16
+    n_epochs: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.003
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    pred_coef: float = 1.0
+    beta: float = 0.01
+    intrinsic_sign: float = -1.0
+    hidden_dim: int = 64
+    lstm_dim: int | None = None
+    n_heads: int = 1
+    n_hops: int = 3
+    comm_range: float | None = None
+    share_extractor: bool = False
+    critic: Literal["graph", "transfer", "mlp"] = "mlp"
+    opponent_summary: Literal["lstm", "mean"] = "lstm"
+    relation_residual: bool = True
+    nearest_allies: int | None = 4
+    nearest_opponents: int | None = 3
+    max_cycles: int = 50
+
+    def __post_init__(self) -> None:
+        _check_choice("lr_schedule", self.lr_schedule, ("constant", "linear"))
+        _check_choice("critic", self.critic, ("graph", "transfer", "mlp"))
+        _check_choice("opponent_summary", self.opponent_summary, ("lstm", "mean"))
+        if not 0.0 <= self.lr_decay_from < 1.0:
+            raise ValueError(f"lr_decay_from must be in [0, 1), got {self.lr_decay_from}")
+
+
+TUNED = Settings()
+"""train.py's default settings."""
+
+
+@dataclass(frozen=True)
+class HeldThenLinear:
+    """An SB3 learning-rate schedule: ``initial`` until ``decay_from`` of the budget, then linearly down to 0.
+
+    Called with SB3's ``progress_remaining`` (1 at the start, 0 at the end), it returns
+    ``initial * min(1, max(0, progress_remaining + lead) / (1 - decay_from))``.
+
+    :param initial: the held learning rate
+    :param decay_from: the fraction of the budget where the decay starts (0: from the first update)
+    :param lead: one rollout as a fraction of the budget: SB3 asks for the rate after collecting a rollout, and
+        this shifts its progress back to the update's start, where train.py reads it (module docstring); 0 gives
+        the rate at the progress SB3 passes
+    """
+
+    initial: float
+    decay_from: float = 0.5
+    lead: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.decay_from < 1.0:
+            raise ValueError(f"decay_from must be in [0, 1), got {self.decay_from}")
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * min(1.0, max(0.0, progress_remaining + self.lead) / (1.0 - self.decay_from))
+
+
+def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settings = TUNED) -> dict[str, Any]:
+    """The ``policy_kwargs`` of ``method`` trained on ``n_agents`` v ``n_opponents``.
+
+    The architecture does not depend on the team size, except the slot counts of the MLP baseline and of an MLP
+    value extractor (the nearest ones that the policy's locality keeps), taken from this training scenario and
+    saved with the model, so a model loaded for another team size keeps its input width.
+
+    :param method: ``"cpf-rgr"``, ``"transfer"`` or ``"mlp"``
+    :param n_agents: team size ``N`` of the training scenario
+    :param n_opponents: opponents ``M`` of the training scenario
+    :param settings: the settings to map
+    """
+    _check_choice("method", method, METHODS)
+    if method == "mlp":
+        return dict(net_arch=[settings.hidden_dim, settings.hidden_dim], ally_slots=n_agents - 1,
+                    opponent_slots=n_opponents)
+    own_critic = None if settings.share_extractor else settings.critic
+    critic_slots = {}
+    if own_critic == "mlp":
+        critic_slots = dict(
+            critic_ally_slots=_capped(n_agents - 1, settings.nearest_allies),
+            critic_opponent_slots=_capped(n_opponents, settings.nearest_opponents),
+        )
+    return dict(
+        **critic_slots, hidden_dim=settings.hidden_dim, lstm_dim=settings.lstm_dim, n_heads=settings.n_heads,
+        n_hops=settings.n_hops, comm_range=settings.comm_range, opponent_graph=method == "cpf-rgr",
+        opponent_summary=settings.opponent_summary, relation_residual=settings.relation_residual,
+        nearest_allies=settings.nearest_allies, nearest_opponents=settings.nearest_opponents,
+        share_features_extractor=settings.share_extractor,
+        critic_opponent_graph=(own_critic == "graph" and method == "cpf-rgr")
+        if own_critic in ("graph", "transfer") else None,
+        critic_features="mlp" if own_critic == "mlp" else "graph",
+    )
+
+
+def _capped(count: int, limit: int | None) -> int:
+    return count if limit is None else min(count, limit)
+
+
+def team_batch_size(settings: Settings, n_agents: int) -> int:
+    """Minibatch size in agent rows: the rollout's ``n_envs * n_steps`` teams split into ``n_minibatches``, rounded
+    up to whole teams (at least 2 rows: SB3's PPO refuses a minibatch of one, a team of one agent)."""
+    teams = settings.n_envs * settings.n_steps
+    return max(math.ceil(teams / settings.n_minibatches) * n_agents, 2)
+
+
+def ppo_kwargs(settings: Settings, n_agents: int) -> dict[str, Any]:
+    """``RGRPPO``'s keyword arguments of ``settings`` for a team of ``n_agents``, except ``learning_rate`` and
+    ``policy_kwargs`` (see :attr:`Recipe.model_kwargs`)."""
+    return dict(
+        n_steps=settings.n_steps, batch_size=team_batch_size(settings, n_agents), n_epochs=settings.n_epochs,
+        gamma=settings.gamma, gae_lambda=settings.gae_lambda, clip_range=settings.clip_range,
+        ent_coef=settings.ent_coef, vf_coef=settings.vf_coef, max_grad_norm=settings.max_grad_norm,
+        pred_coef=settings.pred_coef, beta=settings.beta, intrinsic_sign=settings.intrinsic_sign,
+        stats_window_size=EPISODE_WINDOW * n_agents,
+    )
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """What to build and how long to train for one task, method and training scenario (see :func:`get`).
+
+    Every dictionary property returns a new dictionary, free to change.
+
+    :param task: ``"predator-prey"`` or ``"defender-attacker"``
+    :param method: ``"cpf-rgr"``, ``"transfer"`` or ``"mlp"``
+    :param n_agents: team size ``N`` of the training scenario
+    :param n_opponents: opponents ``M`` of the training scenario
+    :param reward: the env's training reward mode (``"individual"`` or ``"team"``)
+    :param env_steps: the budget in environment steps (one step of one game)
+    :param settings: the PPO, architecture and env settings
+    """
+
+    task: str
+    method: str
+    n_agents: int
+    n_opponents: int
+    reward: str
+    env_steps: int = ENV_STEPS
+    settings: Settings = field(default=TUNED)
+
+    @property
+    def policy(self) -> str:
+        """The policy to pass to ``RGRPPO``."""
+        return POLICIES[self.method]
+
+    @property
+    def policy_kwargs(self) -> dict[str, Any]:
+        """The policy's keyword arguments (:func:`policy_kwargs`)."""
+        return policy_kwargs(self.method, self.n_agents, self.n_opponents, self.settings)
+
+    @property
+    def learning_rate(self) -> float | Callable[[float], float]:
+        """The learning rate for ``model.learn(self.total_timesteps)``: a :class:`HeldThenLinear` whose lead is one
+        rollout (``n_envs * n_steps / env_steps``), or a float with ``lr_schedule="constant"``."""
+        s = self.settings
+        if s.lr_schedule == "constant":
+            return s.learning_rate
+        return HeldThenLinear(s.learning_rate, s.lr_decay_from, lead=s.n_envs * s.n_steps / self.env_steps)
+
+    @property
+    def model_kwargs(self) -> dict[str, Any]:
+        """Everything for ``RGRPPO(recipe.policy, venv, **recipe.model_kwargs)`` but ``seed`` and ``device``."""
+        return dict(learning_rate=self.learning_rate, **ppo_kwargs(self.settings, self.n_agents),
+                    policy_kwargs=self.policy_kwargs)
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``envs.make_vec_env(recipe.task, **recipe.env_kwargs, seed=...)``: the games,
+        the scenario, the reward mode, the episode limit and the shaping discount (the learner's ``gamma``)."""
+        s = self.settings
+        return dict(n_envs=s.n_envs, n_agents=self.n_agents, n_opponents=self.n_opponents, reward=self.reward,
+                    max_cycles=s.max_cycles, shaping_gamma=s.gamma)
+
+    @property
+    def total_timesteps(self) -> int:
+        """The budget for ``model.learn``, which counts VecEnv rows: ``env_steps * n_agents``."""
+        return self.env_steps * self.n_agents
+
+
+def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_opponents: int | None = None, *,
+        reward: str | None = None, env_steps: int = ENV_STEPS, **settings: Any) -> Recipe:
+    """The tuned recipe of ``method`` on ``task`` (train.py's defaults for the same options).
+
+    :param task: ``"predator-prey"`` or ``"defender-attacker"``
+    :param method: ``"cpf-rgr"`` (the full model), ``"transfer"`` (without the opponent graph) or ``"mlp"`` (the
+        MLP baseline)
+    :param n_agents: team size of the training scenario (``None``: the task's, :data:`DEFAULT_SIZES`)
+    :param n_opponents: opponents of the training scenario (``None``: the task's)
+    :param reward: the training reward mode (``None``: the task's, :data:`TASK_REWARDS`)
+    :param env_steps: the budget in environment steps
+    :param settings: fields of :class:`Settings` to change, e.g. ``hidden_dim=128``
+    :raises ValueError: an unknown task, method, reward or setting, or a size or budget below 1
+    """
+    _check_choice("task", task, TASKS)
+    _check_choice("method", method, METHODS)
+    reward = TASK_REWARDS[task] if reward is None else reward
+    _check_choice("reward", reward, ("team", "individual"))
+    default_n, default_m = DEFAULT_SIZES[task]
+    n_agents = default_n if n_agents is None else n_agents
+    n_opponents = default_m if n_opponents is None else n_opponents
+    for name, value in (("n_agents", n_agents), ("n_opponents", n_opponents), ("env_steps", env_steps)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    known = tuple(f.name for f in dataclasses.fields(Settings))
+    unknown = sorted(set(settings) - set(known))
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; choose from {known}")
+    return Recipe(task, method, n_agents, n_opponents, reward, env_steps, dataclasses.replace(TUNED, **settings))
