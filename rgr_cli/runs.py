@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import os
 import time
@@ -92,18 +93,36 @@ class PolicyRef:
     """Whether it was trained on time-aware episodes (``--clock``): its observations carry the time left."""
 
 
+def saved_method(policy_class: object, policy_kwargs: dict) -> str | None:
+    """The method of a model file from its policy class and ``policy_kwargs`` (what ``RGRPPO.save`` writes, with
+    or without train.py): ``EntityMLPPolicy`` is mlp, ``RGRPolicy`` is cpf-rgr or transfer by its
+    ``opponent_graph`` (the class default when the kwargs leave it out); ``None`` when neither tells."""
+    if "opponent_slots" in policy_kwargs:
+        return "mlp"
+    if "opponent_graph" not in policy_kwargs and isinstance(policy_class, type):
+        from sb3_rgr.policies import EntityMLPPolicy, RGRPolicy
+
+        if issubclass(policy_class, EntityMLPPolicy):
+            return "mlp"
+        if issubclass(policy_class, RGRPolicy):
+            # A subclass that passes its arguments on through **kwargs keeps RGRPolicy's default.
+            params = inspect.signature(policy_class).parameters
+            if "opponent_graph" not in params:
+                params = inspect.signature(RGRPolicy).parameters
+            policy_kwargs = {**policy_kwargs, "opponent_graph": params["opponent_graph"].default}
+    if "opponent_graph" in policy_kwargs:
+        return "cpf-rgr" if policy_kwargs["opponent_graph"] else "transfer"
+    return None
+
+
 def _method_of(path: Path, override: str) -> str:
     from .checkpoints import CheckpointError, read_model_info
 
     try:
-        kwargs = read_model_info(path).get("policy_kwargs", {})
+        data = read_model_info(path)
     except CheckpointError as exc:  # a sound archive whose content SB3 cannot read
         raise CLIError(f"{exc.path} is unusable: {exc.reason}") from None
-    found = None
-    if "opponent_slots" in kwargs:
-        found = "mlp"
-    elif "opponent_graph" in kwargs:
-        found = "cpf-rgr" if kwargs["opponent_graph"] else "transfer"
+    found = saved_method(data.get("policy_class"), data.get("policy_kwargs") or {})
     if found is not None:
         if override != "auto" and override != found:
             raise CLIError(f"{path} holds a {found} policy, not {override}")

@@ -143,3 +143,35 @@ def test_bad_values_exit_with_one_line(args, reason):
 def test_wrong_task_for_a_run_is_refused(runs):
     result = _run("evaluate.py", str(runs / "pp-cpf"), "--task", "defender-attacker", "--episodes", "1", check=False)
     assert result.returncode == 2 and "was trained on predator-prey, not defender-attacker" in result.stderr
+
+
+def test_model_files_saved_by_rgrppo_need_no_method_flag(tmp_path):
+    """Files written by ``RGRPPO.save`` outside train.py (the class defaults keep ``opponent_graph`` out of the
+    saved policy kwargs): evaluate.py reads the method from the policy class and kwargs in the file."""
+    import envs
+    from rgr_cli import runs as run_folders
+    from sb3_rgr import RGRPPO
+
+    venv = envs.make_vec_env("predator-prey", 2, n_agents=3, n_opponents=2, seed=0, max_cycles=8)
+    made = {
+        "cpf.zip": ("RGRPolicy", dict(hidden_dim=8, n_hops=1)),
+        "transfer.zip": ("RGRPolicy", dict(hidden_dim=8, n_hops=1, opponent_graph=False)),
+        "mlp.zip": ("EntityMLPPolicy", None),
+    }
+    for name, (policy, kwargs) in made.items():
+        model = RGRPPO(policy, venv, n_steps=8, policy_kwargs=kwargs, seed=0, device="cpu")
+        model.learn(model.n_steps * model.n_envs)  # one rollout and update: 16 env steps
+        model.save(tmp_path / name)
+    assert "opponent_graph" not in RGRPPO.load(tmp_path / "cpf.zip", device="cpu").policy_kwargs
+    assert [run_folders.resolve_policy(str(tmp_path / name), task="predator-prey").method for name in made] == [
+        "cpf-rgr", "transfer", "mlp"
+    ]
+    _run("evaluate.py", *(str(tmp_path / name) for name in made), "--task", "predator-prey", "--episodes", "2",
+         "--n-envs", "2", "--no-references", "--out-dir", str(tmp_path / "eval"))
+    rows = _rows(tmp_path / "eval" / "results.json")
+    assert [(r["policy"], r["method"], r["trained_on"]) for r in rows] == [
+        ("CPF-RGR", "cpf-rgr", "3v2"), ("TRANSFER", "transfer", "3v2"), ("MLP", "mlp", "3v2")
+    ]
+    refused = _run("evaluate.py", str(tmp_path / "cpf.zip"), "--task", "predator-prey", "--method", "mlp",
+                   "--episodes", "1", check=False)
+    assert refused.returncode == 2 and "holds a cpf-rgr policy, not mlp" in refused.stderr
