@@ -288,10 +288,12 @@ def test_run_folders_from_before_the_critic_option_load_with_their_critic(tmp_pa
         (run / "config.json").write_text(json.dumps({"run_name": "r", "args": {"seed": 3, **saved}}))
         args, _ = runs.load_config(run)
         assert (args.critic, args.seed) == (expected, 3)
-        # and without the relation residual, which did not exist either (unless the folder says so)
+        # and without the relation residual or locality, which did not exist either (unless the folder says so)
         assert args.relation_residual is False
+        assert (args.nearest_allies, args.nearest_opponents) == (None, None)
     run = tmp_path / "new"
     run.mkdir()
-    saved = {"critic": "mlp", "relation_residual": True}
+    saved = {"critic": "mlp", "relation_residual": True, "nearest_allies": 4, "nearest_opponents": 2}
     (run / "config.json").write_text(json.dumps({"run_name": "r", "args": saved}))
-    assert runs.load_config(run)[0].relation_residual is True
+    args = runs.load_config(run)[0]
+    assert (args.relation_residual, args.nearest_allies, args.nearest_opponents) == (True, 4, 2)
