@@ -50,13 +50,20 @@ def nearest_entities(rows: th.Tensor, mask: th.Tensor, k: int) -> tuple[th.Tenso
     :param k: how many rows to keep
     :return: the kept rows ``(R, k, F_e)``, their mask ``(R, k)`` and their slots ``(R, k)`` (int64)
     """
-    n_rows, n_entities, width = rows.shape
     key = (rows[..., 0].square() + rows[..., 1].square()).detach().masked_fill(~(mask > 0), float("inf"))
     slots = th.argsort(key, dim=1, stable=True)[:, :k]
-    # Whole rows picked by flat index: cheaper than an element-wise gather with the index expanded over F_e.
-    flat = slots + n_entities * th.arange(n_rows, device=rows.device)[:, None]
-    picked = rows.reshape(n_rows * n_entities, width).index_select(0, flat.reshape(-1)).view(n_rows, k, width)
-    return picked, th.gather(mask, 1, slots), slots
+    return gather_rows(rows, slots), th.gather(mask, 1, slots), slots
+
+
+def gather_rows(table: th.Tensor, slots: th.Tensor) -> th.Tensor:
+    """``table[r, slots[r, c]]`` for every row ``r``: ``(R, K, F)`` and ``(R, k)`` int64 to ``(R, k, F)``.
+
+    Whole rows are picked by flat index: 3x cheaper than an element-wise gather (and its scatter backward) with
+    the index expanded over ``F``.
+    """
+    n_rows, n_entities, width = table.shape
+    flat = slots + n_entities * th.arange(n_rows, device=table.device)[:, None]
+    return table.reshape(n_rows * n_entities, width).index_select(0, flat.reshape(-1)).view(n_rows, -1, width)
 
 
 def self_as_entity(self_obs: th.Tensor, entity_dim: int) -> th.Tensor:
@@ -267,7 +274,6 @@ class OpponentLSTM(nn.Module):
         alive = opponents_mask.bool()
         n_alive = alive.sum(dim=1)
         all_alive = bool(alive.all())
-        rows, n_slots, dim = h_opp.shape
         if order_key is None and all_alive:
             packed = h_opp  # nothing to compact or reorder
         else:
@@ -276,11 +282,7 @@ class OpponentLSTM(nn.Module):
                 order = th.argsort((~alive).to(th.int8), dim=1, stable=True)
             else:
                 order = th.argsort(order_key.detach().masked_fill(~alive, float("inf")), dim=1, stable=True)
-            order = order[:, :longest]
-            # Whole d-rows picked by flat index: 3x cheaper than an element-wise gather (and its scatter
-            # backward) with the index expanded over d.
-            order = order + n_slots * th.arange(rows, device=order.device)[:, None]
-            packed = h_opp.reshape(rows * n_slots, dim).index_select(0, order.reshape(-1)).view(rows, -1, dim)
+            packed = gather_rows(h_opp, order[:, :longest])
         if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
             out, _ = self.lstm(packed)
         else:
