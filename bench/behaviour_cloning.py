@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from bench.machine import describe  # noqa: E402
 from envs import scripted  # noqa: E402
-from rgr_cli.config import DEFAULT_SIZES, Scenario, TrainArgs  # noqa: E402
+from rgr_cli.config import DEFAULT_SIZES, Scenario, train_defaults  # noqa: E402
 from rgr_cli.model import build_model  # noqa: E402
 from rgr_cli.rollout import greedy_policy, model_policy, run_episodes  # noqa: E402
 
@@ -90,7 +91,8 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for method in args.methods:
         env = envs.make_vec_env(args.task, 4, scenario.n_agents, scenario.n_opponents, seed=0)
-        model = build_model(TrainArgs(task=args.task, method=method, **overrides), env, scenario, 0, "cpu")
+        train_args = dataclasses.replace(train_defaults(args.task), method=method, **overrides)
+        model = build_model(train_args, env, scenario, 0, "cpu")
         start = time.perf_counter()
         clone(model, obs, actions, scenario.n_agents, args.epochs, teams_per_batch=256)
         seconds = time.perf_counter() - start

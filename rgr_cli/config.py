@@ -38,7 +38,8 @@ PAPER_CURRICULA = {
 }
 
 # train.py's defaults: the library's tuned recipe (sb3_rgr.recipes), so the CLI and a recipe cannot drift apart.
-_TUNED = recipes.TUNED
+# The class defaults are the default task's; train_defaults(task) gives another task's.
+_TUNED = recipes.tuned("predator-prey")
 
 
 @dataclass(frozen=True)
@@ -182,7 +183,8 @@ class TrainArgs:
     form; 4 changes nothing up to teams of 5)."""
     nearest_opponents: int | None = _TUNED.nearest_opponents
     """cpf-rgr / transfer: locality: each agent attends to, relates, predicts and summarises only its this many
-    nearest alive opponents (None: every opponent, the paper's form; 3 changes nothing up to 3 opponents)."""
+    nearest alive opponents (None: every opponent, the paper's form; task default: 2 prey, 3 attackers, which
+    changes nothing at the default 5v2 / 2v3)."""
     max_cycles: int = _TUNED.max_cycles
     """Episode limit in steps."""
     clock: bool = False
@@ -256,9 +258,18 @@ STRUCTURAL_FIELDS = (
 )
 
 
-def preset_defaults(name: str, base: TrainArgs | None = None) -> TrainArgs:
-    """The argument defaults of a preset (``"none"``: the embedded default run)."""
-    base = base or TrainArgs()
+def train_defaults(task: str = "predator-prey") -> TrainArgs:
+    """train.py's defaults on ``task``: the class defaults with the task's own tuned settings
+    (:data:`sb3_rgr.recipes.TASK_SETTINGS`)."""
+    tuned = recipes.tuned(task)
+    return TrainArgs(task=task, **{name: getattr(tuned, name) for name in recipes.TASK_SPECIFIC})
+
+
+def preset_defaults(name: str, base: TrainArgs | None = None, task: str | None = None) -> TrainArgs:
+    """The argument defaults of a preset (``"none"``: the embedded default run) on ``task`` (``None``: the
+    preset's task, else the default one); a preset's own settings win over the task's."""
+    if base is None:
+        base = train_defaults(task or PRESETS.get(name, {}).get("task", "predator-prey"))
     if name == "none":
         return dataclasses.replace(base, preset="none")
     if name not in PRESETS:

@@ -1,8 +1,9 @@
 """Command lines of ``train.py`` and ``evaluate.py``.
 
-``--preset`` and ``--resume`` change the *defaults* of every other option (a preset's settings, or the
-resumed run's saved arguments), so they are read first and the command line is then parsed by tyro with
-those defaults: explicit options always win, and ``--help`` shows the defaults that would apply.
+``--preset``, ``--task`` and ``--resume`` change the *defaults* of every other option (a preset's settings, a
+task's tuned settings, or the resumed run's saved arguments), so they are read first and the command line is
+then parsed by tyro with those defaults: explicit options always win, and ``--help`` shows the defaults that
+would apply.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 import tyro
 
 from . import runs
-from .config import STRUCTURAL_FIELDS, EvalArgs, TrainArgs, preset_defaults, validate_eval, validate_train
+from .config import STRUCTURAL_FIELDS, TASK_NAMES, EvalArgs, TrainArgs, preset_defaults, validate_eval, validate_train
 from .errors import CLIError, parse_cli
 
 
@@ -30,6 +31,7 @@ class TrainInvocation:
 def _prescan(argv: Sequence[str]) -> argparse.Namespace:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default="none")
+    pre.add_argument("--task", default=None)
     pre.add_argument("--run-dir", "--run_dir", dest="run_dir", default=None)
     pre.add_argument("--resume", action="store_true")
     pre.add_argument("--no-resume", dest="resume", action="store_false")
@@ -46,7 +48,9 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
         saved, name = runs.load_config(run_dir)
         defaults = dataclasses.replace(saved, resume=True, run_dir=str(run_dir))
     else:
-        defaults = preset_defaults(pre.preset)
+        # An unknown --task is left to tyro, whose message names the choices.
+        task = pre.task if pre.task in TASK_NAMES else None
+        defaults = preset_defaults(pre.preset, task=task)
     args = parse_cli(lambda a: tyro.cli(TrainArgs, args=a, default=defaults, prog="train.py"), argv)
     if saved is not None:
         changed = [f for f in STRUCTURAL_FIELDS if getattr(args, f) != getattr(saved, f)]

@@ -13,7 +13,7 @@ tuned on this project's two tasks (README, docs/cli.md)::
     model = RGRPPO(recipe.policy, venv, **recipe.model_kwargs, seed=0)
     model.learn(recipe.total_timesteps)
 
-This module is the one table both use: ``rgr_cli``'s ``TrainArgs`` takes its defaults from :data:`TUNED`,
+This module is the one table both use: ``rgr_cli``'s ``TrainArgs`` takes its defaults from :func:`tuned`,
 :data:`ENV_STEPS`, :data:`TASK_REWARDS` and :data:`DEFAULT_SIZES`, and builds its models with
 :func:`policy_kwargs` and :func:`ppo_kwargs`, so train.py and a recipe cannot drift apart. It imports neither
 torch nor SB3 (train.py reads it before parsing its command line).
@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 TASKS: tuple[str, ...] = ("predator-prey", "defender-attacker")
@@ -136,7 +136,24 @@ class Settings:
 
 
 TUNED = Settings()
-"""train.py's default settings."""
+"""The tuned settings both tasks share; :func:`tuned` adds each task's own (:data:`TASK_SETTINGS`)."""
+
+TASK_SETTINGS: dict[str, dict[str, Any]] = {
+    "predator-prey": dict(nearest_opponents=2),
+    "defender-attacker": {},
+}
+"""The settings where a task's tuned value differs from :data:`TUNED`. Predator-prey keeps its 2 nearest prey: at
+5v2 that changes nothing (bit-for-bit the same training), and the 5v2 policies tested unchanged on 10v4 / 15v5 /
+20v6 won more with 2 than with 3 on every seed measured (docs/plugin.md, "Locality"); defender-attacker needs its
+3 attackers at 2v3."""
+TASK_SPECIFIC: tuple[str, ...] = tuple(sorted({name for overrides in TASK_SETTINGS.values() for name in overrides}))
+"""The names of the settings that depend on the task."""
+
+
+def tuned(task: str) -> Settings:
+    """train.py's default settings on ``task``: :data:`TUNED` with the task's :data:`TASK_SETTINGS`."""
+    _check_choice("task", task, TASKS)
+    return dataclasses.replace(TUNED, **TASK_SETTINGS[task])
 
 
 @dataclass(frozen=True)
@@ -235,7 +252,7 @@ class Recipe:
     :param n_opponents: opponents ``M`` of the training scenario
     :param reward: the env's training reward mode (``"individual"`` or ``"team"``)
     :param env_steps: the budget in environment steps (one step of one game)
-    :param settings: the PPO, architecture and env settings
+    :param settings: the PPO, architecture and env settings (``None``: the task's, :func:`tuned`)
     """
 
     task: str
@@ -244,7 +261,11 @@ class Recipe:
     n_opponents: int
     reward: str
     env_steps: int = ENV_STEPS
-    settings: Settings = field(default=TUNED)
+    settings: Settings | None = None
+
+    def __post_init__(self) -> None:
+        if self.settings is None:
+            object.__setattr__(self, "settings", tuned(self.task))
 
     @property
     def policy(self) -> str:
@@ -296,7 +317,7 @@ def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_oppon
     :param n_opponents: opponents of the training scenario (``None``: the task's)
     :param reward: the training reward mode (``None``: the task's, :data:`TASK_REWARDS`)
     :param env_steps: the budget in environment steps
-    :param settings: fields of :class:`Settings` to change, e.g. ``hidden_dim=128``
+    :param settings: fields of :class:`Settings` to change from the task's (:func:`tuned`), e.g. ``hidden_dim=128``
     :raises ValueError: an unknown task, method, reward or setting, or a size or budget below 1
     """
     _check_choice("task", task, TASKS)
@@ -313,4 +334,4 @@ def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_oppon
     unknown = sorted(set(settings) - set(known))
     if unknown:
         raise ValueError(f"unknown settings {unknown}; choose from {known}")
-    return Recipe(task, method, n_agents, n_opponents, reward, env_steps, dataclasses.replace(TUNED, **settings))
+    return Recipe(task, method, n_agents, n_opponents, reward, env_steps, dataclasses.replace(tuned(task), **settings))

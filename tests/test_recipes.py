@@ -8,8 +8,9 @@ import pytest
 import torch as th
 
 import envs
-from rgr_cli.config import Scenario, TrainArgs, learning_rate_at, reward_of, shaping_gamma_of
+from rgr_cli.config import Scenario, TrainArgs, learning_rate_at, reward_of, shaping_gamma_of, train_defaults
 from rgr_cli.model import build_model, make_env
+from rgr_cli.parsing import parse_train
 from sb3_rgr import RGRPPO, recipes
 from sb3_rgr.policies import EntityMLPPolicy, RGRPolicy
 
@@ -18,13 +19,16 @@ CASES = [(task, method) for task in recipes.TASKS for method in recipes.METHODS]
 SCENARIO = Scenario(6, 4)
 
 
+def _settings_of(args: TrainArgs) -> dict:
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)}
+
+
 def test_train_args_defaults_are_the_tuned_settings():
-    args = TrainArgs()
-    assert {f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)} == dataclasses.asdict(
-        recipes.TUNED)
+    args = parse_train([]).args
+    assert _settings_of(args) == _settings_of(TrainArgs()) == dataclasses.asdict(recipes.tuned("predator-prey"))
     assert args.total_timesteps == recipes.ENV_STEPS == 2_000_000
     assert (args.task, args.method, args.agents, args.opponents) == ("predator-prey", "cpf-rgr", None, None)
-    assert recipes.get("predator-prey").settings == recipes.TUNED
+    assert recipes.get("predator-prey").settings == recipes.tuned("predator-prey")
     tuned = recipes.TUNED
     assert (tuned.learning_rate, tuned.lr_schedule, tuned.lr_decay_from, tuned.ent_coef) == (1e-3, "linear", 0.5, 0.003)
     assert (tuned.n_envs, tuned.n_steps, tuned.n_minibatches, tuned.n_epochs, tuned.hidden_dim, tuned.critic) == (
@@ -32,10 +36,30 @@ def test_train_args_defaults_are_the_tuned_settings():
     assert (tuned.relation_residual, tuned.nearest_allies, tuned.nearest_opponents) == (True, 4, 3)
 
 
+@pytest.mark.parametrize("argv", [["--task", "defender-attacker"], ["--task=defender-attacker", "--seed", "3"],
+                                  ["--method", "transfer", "--task", "defender-attacker"]])
+def test_task_specific_defaults_follow_the_task(argv):
+    """--task picks the task's tuned settings (2 nearest prey, 3 nearest attackers); an explicit option wins."""
+    assert recipes.TASK_SPECIFIC == ("nearest_opponents",)
+    args = parse_train(argv).args
+    assert _settings_of(args) == _settings_of(train_defaults("defender-attacker")) == dataclasses.asdict(
+        recipes.tuned("defender-attacker"))
+    assert (args.nearest_opponents, parse_train([]).args.nearest_opponents) == (3, 2)
+    assert parse_train([*argv, "--nearest-opponents", "1"]).args.nearest_opponents == 1
+    assert parse_train(["--nearest-opponents", "None"]).args.nearest_opponents is None
+    assert recipes.get("defender-attacker").settings.nearest_opponents == 3
+    assert recipes.Recipe("predator-prey", "cpf-rgr", 5, 2, "individual").settings == recipes.tuned("predator-prey")
+    # The paper presets keep the paper's form on either task.
+    assert parse_train(["--preset", "paper-defender-attacker"]).args.nearest_opponents is None
+    assert parse_train(["--preset", "paper-predator-prey", "--task", "defender-attacker"]).args.nearest_opponents \
+        is None
+
+
 @pytest.mark.parametrize("task, method", CASES)
 def test_train_py_builds_the_recipes_model(task, method, monkeypatch):
     """The same RGRPPO, env and learning rates from train.py's defaults and from ``recipes.get``."""
-    args = TrainArgs(task=task, method=method, agents=SCENARIO.n_agents, opponents=SCENARIO.n_opponents)
+    args = parse_train(["--task", task, "--method", method, "--agents", str(SCENARIO.n_agents),
+                        "--opponents", str(SCENARIO.n_opponents)]).args
     recipe = recipes.get(task, method, n_agents=SCENARIO.n_agents, n_opponents=SCENARIO.n_opponents)
 
     calls = []
@@ -60,7 +84,8 @@ def test_train_py_builds_the_recipes_model(task, method, monkeypatch):
     assert cli.policy_kwargs == lib.policy_kwargs
     if method != "mlp":
         assert lib.policy_kwargs["opponent_graph"] == (method == "cpf-rgr")
-        assert (lib.policy_kwargs["critic_ally_slots"], lib.policy_kwargs["critic_opponent_slots"]) == (4, 3)
+        assert (lib.policy_kwargs["critic_ally_slots"], lib.policy_kwargs["critic_opponent_slots"]) == (
+            4, 2 if task == "predator-prey" else 3)
     for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef", "vf_coef", "max_grad_norm",
                  "pred_coef", "beta", "intrinsic_sign", "n_envs", "_stats_window_size"):
         assert getattr(cli, name) == getattr(lib, name), name
