@@ -3,6 +3,7 @@
     python train.py                                   # CPF-RGR, predator-prey 5v2, about 30 minutes on CPU
     python train.py --method transfer --task defender-attacker --agents 3 --opponents 5
     python train.py --preset paper-predator-prey      # the paper's curriculum 5v2 -> ... -> 20v6
+    python train.py --preset cpu-predator-prey        # the default run, then 10v4 and 20v6 stages
     python train.py --run-dir runs/x --resume         # continue a killed run from its newest checkpoint
     python train.py --help                            # every option
 """

@@ -10,6 +10,7 @@ import dataclasses
 import math
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
@@ -21,7 +22,8 @@ from .errors import CLIError
 Task = Literal["predator-prey", "defender-attacker"]
 Method = Literal["cpf-rgr", "transfer", "mlp"]
 Reward = Literal["team", "individual"]
-PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker"]
+PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker", "cpu-predator-prey",
+                     "cpu-defender-attacker"]
 
 TASK_NAMES: tuple[str, ...] = recipes.TASKS
 REWARD_NAMES: tuple[str, ...] = ("team", "individual")
@@ -74,7 +76,8 @@ class TrainArgs:
 
     With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 30 minutes of one CPU
     core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
-    the paper's curriculum. Budgets count environment steps (one step of one game).
+    the paper's curriculum, --preset cpu-predator-prey / cpu-defender-attacker a curriculum sized for a CPU.
+    Budgets count environment steps (one step of one game).
     """
 
     task: Task = "predator-prey"
@@ -88,7 +91,9 @@ class TrainArgs:
     plain shared-parameter PPO over the flattened entity rows, nearest first (no graph, no communication; its input
     width is fixed by the first stage, so a curriculum keeps the first stage's slot counts)."""
     preset: PresetName = "none"
-    """Start from the paper's settings (curriculum, PPO, 128 envs x 128 steps); other options override it."""
+    """paper-*: the paper's settings (curriculum, PPO, 128 envs x 128 steps); cpu-*: curricula sized for a 2-core CPU
+    (the default run, then short fine-tuning stages on bigger teams: predator-prey 5v2 -> 10v4 -> 20v6,
+    defender-attacker 2v3 -> 5v8 -> 7v10). Other options override a preset."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
     total_timesteps: int | None = recipes.ENV_STEPS
@@ -96,8 +101,17 @@ class TrainArgs:
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
     updates_per_stage: int | None = None
     """PPO updates (rollouts of --n-envs x --n-steps) per curriculum stage, used when --total-timesteps is None."""
+    stage_steps: str = ""
+    """Environment steps of each curriculum stage, comma-separated, one per stage (e.g. 2000000,307200); each a
+    multiple of --n-envs. Takes precedence over --total-timesteps and --updates-per-stage."""
     stage_until_success: float | None = None
     """End a stage early once the rolling success rate (last 100 episodes) reaches this fraction, e.g. 0.95."""
+    init_from: str | None = None
+    """A model .zip (or a run folder: its model.zip) whose weights the first trained stage starts from, with a fresh
+    optimiser (fine-tuning); it must have this run's architecture."""
+    start_stage: int = 1
+    """Begin at this curriculum stage (1-based): the stages before it count as done, --init-from being their result
+    (e.g. a curriculum preset continued from a finished default run, stage 1 being that run)."""
     n_envs: int = _TUNED.n_envs
     """Parallel games; the VecEnv has --n-envs x team-size rows."""
     n_steps: int = _TUNED.n_steps
@@ -242,11 +256,20 @@ PAPER_PPO = dict(
     checkpoint_every=50,
 )
 
+# Curricula sized for a 2-core CPU: the default run, then short fine-tuning stages on bigger teams (every later stage
+# starts from the one before). Sizes in between and beyond are tested, not trained (docs/cli.md, "Curriculum presets").
+CPU_CURRICULA: dict[str, dict[str, str]] = {
+    "predator-prey": dict(curriculum="5v2,10v4,20v6", stage_steps="2000000,307200,153600"),
+    "defender-attacker": dict(curriculum="2v3,5v8,7v10", stage_steps="2000000,307200,153600"),
+}
+
 PRESETS: dict[str, dict] = {
     "paper-predator-prey": dict(task="predator-prey", curriculum=PAPER_CURRICULA["predator-prey"], **PAPER_PPO),
     "paper-defender-attacker": dict(
         task="defender-attacker", curriculum=PAPER_CURRICULA["defender-attacker"], **PAPER_PPO
     ),
+    "cpu-predator-prey": dict(task="predator-prey", **CPU_CURRICULA["predator-prey"]),
+    "cpu-defender-attacker": dict(task="defender-attacker", **CPU_CURRICULA["defender-attacker"]),
 }
 
 # Options that define what is trained; a resumed run must keep them.
@@ -254,7 +277,7 @@ STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
-    "relation_residual", "nearest_allies", "nearest_opponents",
+    "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps", "init_from", "start_stage",
 )
 
 
@@ -304,6 +327,22 @@ def stages_of(args: TrainArgs) -> list[Scenario]:
     return [Scenario(args.agents or default_n, args.opponents or default_m)]
 
 
+def parse_stage_steps(text: str) -> list[int]:
+    """``"2000000,307200"`` -> ``[2000000, 307200]``; an empty string gives an empty list."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise CLIError(f"cannot read --stage-steps {text!r}; write whole numbers separated by commas") from None
+
+
+def init_model_path(args: TrainArgs) -> Path | None:
+    """The model file of ``--init-from`` (a run folder stands for its ``model.zip``), or ``None``."""
+    if args.init_from is None:
+        return None
+    path = Path(args.init_from)
+    return path / "model.zip" if path.is_dir() else path
+
+
 def _require(ok: bool, message: str) -> None:
     if not ok:
         raise CLIError(message)
@@ -332,7 +371,9 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     _require(args.hidden_dim % args.n_heads == 0,
              f"--hidden-dim ({args.hidden_dim}) must be a multiple of --n-heads ({args.n_heads})")
-    if args.total_timesteps is not None:
+    if args.stage_steps:
+        pass  # checked below; it takes precedence over both other budgets
+    elif args.total_timesteps is not None:
         _require(args.total_timesteps > 0, f"--total-timesteps must be > 0, got {args.total_timesteps}")
         per_stage_quantum = args.n_envs * len(stages)
         _require(
@@ -345,6 +386,20 @@ def validate_train(args: TrainArgs) -> None:
                  "give a budget: --total-timesteps or --updates-per-stage")
     if args.updates_per_stage is not None:
         _require(args.updates_per_stage >= 1, f"--updates-per-stage must be >= 1, got {args.updates_per_stage}")
+    if args.stage_steps:
+        steps = parse_stage_steps(args.stage_steps)
+        _require(len(steps) == len(stages),
+                 f"--stage-steps gives {len(steps)} budgets for {len(stages)} stages ({args.stage_steps!r})")
+        for budget in steps:
+            _require(budget > 0 and budget % args.n_envs == 0,
+                     f"every --stage-steps budget must be a positive multiple of --n-envs ({args.n_envs}), "
+                     f"got {budget}")
+    _require(1 <= args.start_stage <= len(stages),
+             f"--start-stage must be in [1, {len(stages)}] (the stages of this run), got {args.start_stage}")
+    _require(args.start_stage == 1 or args.init_from is not None,
+             f"--start-stage {args.start_stage} skips stages: give their result with --init-from")
+    init = init_model_path(args)
+    _require(init is None or init.is_file(), f"--init-from: no model file at {init}")
     if args.stage_until_success is not None:
         _require(0.0 < args.stage_until_success <= 1.0,
                  f"--stage-until-success must be in (0, 1], got {args.stage_until_success}")

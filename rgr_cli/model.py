@@ -7,7 +7,7 @@ from pathlib import Path
 
 from sb3_rgr import recipes
 
-from .config import Scenario, TrainArgs, stages_of
+from .config import Scenario, TrainArgs, init_model_path, stages_of
 from .errors import CLIError
 
 EPISODE_WINDOW = recipes.EPISODE_WINDOW
@@ -43,10 +43,22 @@ def settings_of(args: TrainArgs) -> recipes.Settings:
     return recipes.Settings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)})
 
 
+SLOT_KWARGS = ("ally_slots", "opponent_slots", "critic_ally_slots", "critic_opponent_slots")
+"""The policy kwargs that fix an input width to the team size a model was first built for."""
+
+
 def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     """The size-independent architecture of the method (what ``load_into`` needs to match); the slot counts of
-    the MLP, and of an MLP value extractor, come from the first stage (:func:`sb3_rgr.recipes.policy_kwargs`)."""
-    return recipes.policy_kwargs(args.method, first_stage.n_agents, first_stage.n_opponents, settings_of(args))
+    the MLP, and of an MLP value extractor, come from the first stage (:func:`sb3_rgr.recipes.policy_kwargs`), or
+    from the ``--init-from`` model, which was built for its own first stage."""
+    kwargs = recipes.policy_kwargs(args.method, first_stage.n_agents, first_stage.n_opponents, settings_of(args))
+    init = init_model_path(args)
+    if init is not None:
+        from stable_baselines3.common.save_util import load_from_zip_file
+
+        saved = load_from_zip_file(init, load_data=True, device="cpu")[0].get("policy_kwargs", {})
+        kwargs.update({k: saved[k] for k in SLOT_KWARGS if k in kwargs and k in saved})
+    return kwargs
 
 
 def batch_size(args: TrainArgs, n_agents: int) -> int:

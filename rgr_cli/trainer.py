@@ -22,7 +22,18 @@ from stable_baselines3.common.utils import ConstantSchedule
 
 from . import runs
 from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
-from .config import METHOD_LABELS, Scenario, TrainArgs, learning_rate_at, reward_of, shaping_gamma_of, stages_of
+from .config import (
+    METHOD_LABELS,
+    Scenario,
+    TrainArgs,
+    init_model_path,
+    learning_rate_at,
+    parse_stage_steps,
+    reward_of,
+    shaping_gamma_of,
+    stages_of,
+)
+from .errors import CLIError
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
 from .model import build_model, make_env, resize_rollout, resolve_device
@@ -34,10 +45,13 @@ from .runlog import RunLogger
 def stage_budgets(args: TrainArgs) -> list[int]:
     """Environment steps of each curriculum stage.
 
-    ``--total-timesteps`` is split as evenly as possible in multiples of ``--n-envs`` (every VecEnv step
-    advances all games at once); otherwise every stage gets ``--updates-per-stage`` full rollouts.
+    ``--stage-steps`` gives them one by one; else ``--total-timesteps`` is split as evenly as possible in multiples
+    of ``--n-envs`` (every VecEnv step advances all games at once); otherwise every stage gets
+    ``--updates-per-stage`` full rollouts. Stages before ``--start-stage`` keep their budget here but are not run.
     """
     n_stages = len(stages_of(args))
+    if args.stage_steps:
+        return parse_stage_steps(args.stage_steps)
     if args.total_timesteps is not None:
         quanta = args.total_timesteps // args.n_envs
         return [(quanta // n_stages + (1 if s < quanta % n_stages else 0)) * args.n_envs for s in range(n_stages)]
@@ -99,9 +113,12 @@ class Trainer:
         self.budgets = stage_budgets(args)
         self.device = resolve_device(args.device)
         self.resume_from = resume_from
-        self.state = TrainerState.from_dict(resume_from[1]) if resume_from else TrainerState()
+        self.first_stage = args.start_stage - 1
+        # A run that skips stages starts as if the stage before its first had just ended.
+        fresh = TrainerState(stage=self.first_stage - 1, stage_done=True) if self.first_stage else TrainerState()
+        self.state = TrainerState.from_dict(resume_from[1]) if resume_from else fresh
         self.checkpoints = CheckpointManager(run_dir / runs.CHECKPOINTS, args.keep_checkpoints, warn=self._say)
-        self.progress = Progress(sum(self.budgets), self.state.steps, enabled=args.progress)
+        self.progress = Progress(sum(self.budgets[self.first_stage:]), self.state.steps, enabled=args.progress)
         self.tracker = None
         self.model = None
         self._clock = time.monotonic()
@@ -139,6 +156,11 @@ class Trainer:
         logger = RunLogger(self.run_dir / runs.TENSORBOARD, self.run_dir / runs.PROGRESS, resume_step)
         exit_code = 1
         try:
+            if self.resume_from is None and self.first_stage:
+                # The skipped stages' result is --init-from: it becomes the stage file the next stage starts from.
+                stage_file = self._stage_path(self.first_stage - 1)
+                stage_file.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(stage_file, init_model_path(self.args).read_bytes())
             if self.resume_from is not None and self.state.stage_done:
                 # Killed between a stage's last checkpoint and its stage file: that checkpoint is the stage file.
                 stage_file = self._stage_path(self.state.stage)
@@ -178,11 +200,14 @@ class Trainer:
             self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
         else:
             model = build_model(args, env, scenario, seed, self.device)
-            if s > 0:
+            source = self._stage_path(s - 1) if s > 0 else init_model_path(args)
+            if source is not None:
                 from sb3_rgr import load_into
 
-                source = self._stage_path(s - 1)
-                load_into(model, source)
+                try:
+                    load_into(model, source)
+                except ValueError as exc:
+                    raise CLIError(f"cannot start {label} from {source}: {exc}") from None
                 self._say(f"{label}: initialised from {source}")
             self.state = dataclasses.replace(self.state, stage=s, stage_start=self.state.steps, stage_updates=0,
                                              stage_done=False)
