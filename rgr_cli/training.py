@@ -54,7 +54,8 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
     run_dir.mkdir(parents=True, exist_ok=True)
     runs.save_config(run_dir, args, invocation.name)
     stages = " -> ".join(str(s) for s in stages_of(args))
-    print(f"run {invocation.name}: {args.method} on {args.task} {stages}, {sum(stage_budgets(args))} env steps, "
+    to_train = sum(stage_budgets(args)[args.start_stage - 1:])
+    print(f"run {invocation.name}: {args.method} on {args.task} {stages}, {to_train} env steps, "
           f"{args.n_envs} games x {args.n_steps} steps per update -> {run_dir}", flush=True)
     trainer = Trainer(args, run_dir, invocation.name, resume_from, on_update=on_update)
     try:

@@ -1,0 +1,70 @@
+"""Copy a finished run's final policy into ``models/`` as ``{task}_{method}_{NvM}.zip`` (its last stage's scenario).
+
+    python models/export.py runs/s19/loc_da_s0
+    python models/export.py runs/s19/loc_pp_s0 --set nearest_opponents=2
+
+``--set`` changes a locality setting saved with the policy (``nearest_allies``, ``nearest_opponents``,
+``comm_range``): these hold no weights, so the file plays as if it had been trained with the new value wherever the
+two agree. The 5v2 default run trained with ``nearest_opponents=3`` before predator-prey's default became 2: at 5v2
+both select nothing, so its weights are those ``python train.py`` trains today, and ``--set nearest_opponents=2``
+makes the file say so. The archive keeps the run's trainer state (task, scenario, arguments), so ``evaluate.py``
+needs no flag to read it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SETTABLE = ("nearest_allies", "nearest_opponents", "comm_range")
+"""Policy kwargs without parameters of their own."""
+
+
+def _setting(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    if not sep or name not in SETTABLE:
+        raise argparse.ArgumentTypeError(f"write NAME=VALUE with NAME one of {SETTABLE}, got {text!r}")
+    return name, ast.literal_eval(value)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a run folder with a final model.zip")
+    parser.add_argument("--set", type=_setting, action="append", default=[], metavar="NAME=VALUE",
+                        help=f"change a saved locality setting ({', '.join(SETTABLE)})")
+    parser.add_argument("--out-dir", type=Path, default=ROOT / "models")
+    opts = parser.parse_args(argv)
+
+    import torch as th
+
+    from rgr_cli.checkpoints import TRAINER_MEMBER, model_archive
+    from sb3_rgr import RGRPPO
+
+    th.set_num_threads(1)
+    source = opts.run / "model.zip"
+    with zipfile.ZipFile(source) as archive:
+        state = json.loads(archive.read(TRAINER_MEMBER))
+    state.pop("format", None)
+    overrides = dict(opts.set)
+    model = RGRPPO.load(source, device="cpu")
+    if overrides:
+        model = RGRPPO.load(source, device="cpu", custom_objects={"policy_kwargs": {**model.policy_kwargs,
+                                                                                   **overrides}})
+        state["args"] = {**state["args"], **overrides}
+        state["exported_with"] = overrides
+    target = opts.out_dir / f"{state['task']}_{state['method']}_{state['scenario']}.zip"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(model_archive(model, state))
+    print(f"{source} -> {target} ({target.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

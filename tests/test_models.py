@@ -1,0 +1,52 @@
+"""Every shipped policy in ``models/`` loads from its file alone and wins on its scenario; one renders."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch as th
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rgr_cli import runs  # noqa: E402
+from rgr_cli.config import Scenario  # noqa: E402
+from rgr_cli.evaluation import evaluate  # noqa: E402
+
+th.set_num_threads(1)
+MODELS = sorted((ROOT / "models").glob("*.zip"))
+EPISODES = 50
+
+
+def test_models_are_shipped_small_and_named_by_scenario():
+    assert MODELS, "models/ holds no policy"
+    assert sum(p.stat().st_size for p in MODELS) < 20e6
+    readme = (ROOT / "models" / "README.md").read_text()
+    for path in MODELS:
+        task, method, scenario = path.stem.split("_")
+        Scenario.parse(scenario)
+        ref = runs.resolve_policy(str(path))
+        assert (ref.task, ref.method, str(ref.trained_on)) == (task, method, scenario)
+        assert path.name in readme, f"{path.name} has no row (and no command) in models/README.md"
+
+
+@pytest.mark.parametrize("path", MODELS, ids=[p.stem for p in MODELS])
+def test_every_model_loads_and_wins_on_its_scenario(path):
+    """50 test episodes of its own scenario: far above the greedy team (the README's SR are over 1000)."""
+    ref = runs.resolve_policy(str(path))
+    trained, greedy = evaluate(ref.task, [ref.trained_on], [ref], ["greedy"], EPISODES, 25, seed=10_000,
+                               max_cycles=ref.max_cycles)
+    assert trained.episodes == greedy.episodes == EPISODES
+    assert trained.sr >= 80.0 and trained.sr > greedy.sr + 10.0, (trained.sr, greedy.sr)
+
+
+def test_a_model_renders_from_a_fresh_clone(tmp_path):
+    path = min(MODELS, key=lambda p: p.stat().st_size)
+    gif = tmp_path / "out.gif"
+    result = subprocess.run([sys.executable, "evaluate.py", str(path), "--render", str(gif), "--episodes", "0"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert gif.stat().st_size > 10_000
