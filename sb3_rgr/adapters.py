@@ -1,17 +1,19 @@
 """Bring an existing flat-observation PettingZoo env to the entity layout.
 
 :class:`FlatLayoutAdapter` wraps a PettingZoo ``ParallelEnv`` whose observations are flat vectors. A
-:class:`FlatLayout` declares where the agent's own position / velocity and each teammate's and
-opponent's relative position / velocity sit in that vector; the adapter turns every observation into
-the Dict of :mod:`sb3_rgr.layout` (absent features become zeros, entries the layout has no place for,
-such as landmarks, are dropped). The learning team are the adapter's agents; every other agent of the
-wrapped env is driven inside the adapter by a fixed policy. The adapter also supplies the ``team`` key
+:class:`FlatLayout` declares where the agent's own position / velocity, each teammate's and
+opponent's relative position / velocity and each landmark's (static entity's) relative position sit in that
+vector; the adapter turns every observation into the Dict of :mod:`sb3_rgr.layout` (absent features become
+zeros, landmarks fill the layout's optional landmark table, entries the layout has no place for are dropped).
+The learning team are the adapter's agents; every other agent of the wrapped env is driven inside the adapter by
+a fixed policy. The adapter also supplies the ``team`` key
 and flags time-limit truncations as ``TimeLimit.truncated`` for SB3. Through SuperSuit it gives a
 VecEnv that :class:`~sb3_rgr.rgr_ppo.RGRPPO` trains on (:func:`supersuit_vec_env`).
 
 :func:`simple_tag_adapter` applies it to mpe2's ``simple_tag`` (``simple_tag_v4`` of mpe2 1.2, else
 ``simple_tag_v3`` of mpe2 1.1; :func:`simple_tag_module`): the adversaries learn, the good agents (the
-opponents) flee by a scripted rule or move at random.
+opponents) flee by a scripted rule or move at random; its obstacles are the landmarks (or dropped, for a run
+without them).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ class FlatLayout:
     :param allies_vel: each teammate's velocity (same order; ``None`` entries allowed)
     :param opponents_pos: each opponent's position relative to the agent
     :param opponents_vel: each opponent's velocity
+    :param landmarks_pos: each static entity's position relative to the agent, in a fixed order (empty: the
+        observation gets no landmark table)
     """
 
     self_pos: int
@@ -63,6 +67,7 @@ class FlatLayout:
     allies_vel: Sequence[int | None]
     opponents_pos: Sequence[int]
     opponents_vel: Sequence[int | None]
+    landmarks_pos: Sequence[int] = ()
 
     def __post_init__(self) -> None:
         if len(self.allies_vel) != len(self.allies_pos) or len(self.opponents_vel) != len(self.opponents_pos):
@@ -89,6 +94,10 @@ class FlatLayout:
 
         own = np.array(pair(self.self_pos) + pair(self.self_vel), dtype=np.int64)
         return own, rows(self.allies_pos, self.allies_vel), rows(self.opponents_pos, self.opponents_vel)
+
+    def landmark_index(self) -> np.ndarray:
+        """Index array of the landmarks' relative positions in the flat observation, ``(L, 2)``."""
+        return np.array([[p, p + 1] for p in self.landmarks_pos], dtype=np.int64).reshape(len(self.landmarks_pos), 2)
 
 
 def random_policy(action_space: spaces.Space) -> OtherPolicy:
@@ -138,7 +147,8 @@ class FlatLayoutAdapter(ParallelEnv):
         self.render_mode = getattr(env.unwrapped, "render_mode", None)
         obs_dim = int(np.prod(env.observation_space(self.possible_agents[0]).shape))
         self._index = flat_layout.gather_index(obs_dim)
-        self._space = layout.make_space(*flat_layout.sizes)
+        self._landmark_index = flat_layout.landmark_index()
+        self._space = layout.make_space(*flat_layout.sizes, n_landmarks=len(self._landmark_index))
         self._other_policy = other_policy or {}
         self._default_policies = {a: random_policy(env.action_space(a)) for a in self.others}
         self._rng = np.random.default_rng()
@@ -173,6 +183,10 @@ class FlatLayoutAdapter(ParallelEnv):
                 layout.OPPONENTS_MASK: alive.copy(),
                 layout.TEAM: self._team.copy(),
             }
+            if len(self._landmark_index):
+                rel = x[self._landmark_index]
+                out[agent][layout.LANDMARKS] = layout.entity_rows(rel, np.zeros_like(rel))
+                out[agent][layout.LANDMARKS_MASK] = np.ones(len(rel), dtype=np.float32)
         return out
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -232,12 +246,15 @@ def simple_tag_module() -> ModuleType:
                       "1.1 and 1.2")
 
 
-def simple_tag_layout(num_good: int = 1, num_adversaries: int = 3, num_obstacles: int = 2) -> FlatLayout:
+def simple_tag_layout(
+    num_good: int = 1, num_adversaries: int = 3, num_obstacles: int = 2, landmarks: bool = True
+) -> FlatLayout:
     """The :class:`FlatLayout` of an adversary's observation in mpe2's simple_tag (v3 and v4, full observability).
 
     An adversary sees ``[self_vel, self_pos, landmark_rel_pos * L, other_agent_rel_pos * (A - 1 + G),
     good_agent_vel * G]``, other agents in world order (adversaries, then good agents) without itself.
-    Teammates' velocities are not observed (zeros).
+    Teammates' velocities are not observed (zeros). The ``L = num_obstacles`` obstacles are the landmarks (static:
+    velocity zero) with ``landmarks=True``; with ``False`` they are dropped.
     """
     others = 4 + 2 * num_obstacles
     good_vel = others + 2 * (num_adversaries - 1 + num_good)
@@ -248,6 +265,7 @@ def simple_tag_layout(num_good: int = 1, num_adversaries: int = 3, num_obstacles
         allies_vel=[None] * (num_adversaries - 1),
         opponents_pos=[others + 2 * (num_adversaries - 1 + g) for g in range(num_good)],
         opponents_vel=[good_vel + 2 * g for g in range(num_good)],
+        landmarks_pos=[4 + 2 * k for k in range(num_obstacles)] if landmarks else [],
     )
 
 
@@ -274,6 +292,7 @@ def simple_tag_adapter(
     num_obstacles: int = 2,
     max_cycles: int = 25,
     prey: str = "flee",
+    landmarks: bool = True,
     **kwargs: Any,
 ) -> FlatLayoutAdapter:
     """mpe2's simple_tag (:func:`simple_tag_module`) with the adversaries as the learning team and the good agents
@@ -281,9 +300,11 @@ def simple_tag_adapter(
 
     :param num_good: good agents (the opponents ``M``)
     :param num_adversaries: adversaries (the team ``N``)
-    :param num_obstacles: obstacles (dropped from the layout)
+    :param num_obstacles: obstacles (the layout's landmarks; none: no landmark table)
     :param max_cycles: episode length
     :param prey: ``"flee"`` (scripted) or ``"random"``
+    :param landmarks: the obstacles fill the landmark table; ``False`` drops them (the same world, observed
+        without its obstacles: the comparable run without landmarks)
     :param kwargs: further ``parallel_env`` arguments of the installed version; not the partial-observability
         ones (:data:`PARTIAL_OBSERVABILITY`), which reorder and pad the observation the layout reads
     """
@@ -306,7 +327,8 @@ def simple_tag_adapter(
     if prey == "flee":
         flee = flee_policy(num_good, num_adversaries, num_obstacles)
         policies = {f"agent_{g}": flee for g in range(num_good)}
-    return FlatLayoutAdapter(env, learners, simple_tag_layout(num_good, num_adversaries, num_obstacles), policies)
+    flat_layout = simple_tag_layout(num_good, num_adversaries, num_obstacles, landmarks)
+    return FlatLayoutAdapter(env, learners, flat_layout, policies)
 
 
 def supersuit_vec_env(env: ParallelEnv, n_envs: int, seed: int | None = None, monitor: bool = True) -> VecEnv:

@@ -10,6 +10,7 @@ from torch import nn
 from sb3_rgr import layout
 from sb3_rgr.modules import (
     AgentGraphReasoning,
+    LandmarkAttention,
     OpponentGraphReasoning,
     OpponentLSTM,
     OpponentMean,
@@ -69,6 +70,16 @@ class RGRExtractor(BaseFeaturesExtractor):
     ``opponent_graph=False`` (the TRANSFER baseline): ``m = FC(h^a)`` and no prediction. Both end with
     the interaction module ``h^c`` and output ``[m, h^c]`` (``features_dim = 2 * hidden_dim``).
 
+    Landmarks (the layout's optional static entities): an extractor built with them attends over each agent's
+    present landmarks (:class:`~sb3_rgr.modules.LandmarkAttention`, ``h^l``) and fuses the result,
+    ``m = FC([h^a, h^r, h^l])`` (TRANSFER: ``FC([h^a, h^l])``). The landmarks get their own attention rather than
+    joining the opponents as sources of the agent graph: an obstacle is neither a target nor a teammate, so it
+    must not take attention weight from the opponents or enter the relation graph, the predictions and ``h^r``;
+    and a separate summary is exactly zero when no landmark is present, so an observation without the table (or
+    with every landmark masked) gives the model's output with the landmark branch off. Built without them
+    (the default on a space without the table), the extractor has no landmark parameter and computes exactly
+    what it did before landmarks existed, whatever the observation holds.
+
     :param observation_space: a Dict space of the entity layout
     :param hidden_dim: ``d``, the size of every latent but the LSTM's
     :param lstm_dim: state size of the opponent LSTM, ``h^r`` (``None``: ``d // 2``; the LSTM is the
@@ -88,6 +99,9 @@ class RGRExtractor(BaseFeaturesExtractor):
     :param nearest_opponents: locality: each agent attends to, relates, predicts and summarises only its this many
         nearest alive opponents (``None``: all of them, the paper's form); the other slots' predictions are NaN
         (not predicted), which the prediction loss and the intrinsic reward leave out
+    :param landmarks: build the landmark branch (``None``: when the observation space has a landmark table)
+    :param nearest_landmarks: locality: each agent attends to only its this many nearest present landmarks
+        (``None``: all of them)
     """
 
     def __init__(
@@ -104,14 +118,19 @@ class RGRExtractor(BaseFeaturesExtractor):
         relation_residual: bool = False,
         nearest_allies: int | None = None,
         nearest_opponents: int | None = None,
+        landmarks: bool | None = None,
+        nearest_landmarks: int | None = None,
     ):
         layout.check_space(observation_space)
         if nearest_allies is not None and nearest_allies < 0:
             raise ValueError(f"nearest_allies must be >= 0 or None, got {nearest_allies}")
         if nearest_opponents is not None and nearest_opponents < 1:
             raise ValueError(f"nearest_opponents must be >= 1 or None, got {nearest_opponents}")
+        if nearest_landmarks is not None and nearest_landmarks < 1:
+            raise ValueError(f"nearest_landmarks must be >= 1 or None, got {nearest_landmarks}")
         self.nearest_allies = nearest_allies
         self.nearest_opponents = nearest_opponents
+        self.nearest_landmarks = nearest_landmarks
         if lstm_order not in LSTM_ORDERS:
             raise ValueError(f"unknown lstm_order {lstm_order!r}; choose one of {LSTM_ORDERS}")
         if opponent_summary not in OPPONENT_SUMMARIES:
@@ -125,6 +144,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         self.hidden_dim = hidden_dim
         self.comm_range = comm_range
         self.opponent_graph = opponent_graph
+        self.landmarks = layout.landmark_count(observation_space) > 0 if landmarks is None else landmarks
 
         self.agent_graph = AgentGraphReasoning(self_dim, entity_dim, hidden_dim)
         if opponent_graph:
@@ -133,7 +153,10 @@ class RGRExtractor(BaseFeaturesExtractor):
             self.lstm_dim = max(hidden_dim // 2, 1) if lstm_dim is None else lstm_dim
             summary = OpponentLSTM if opponent_summary == "lstm" else OpponentMean
             self.opponent_lstm = summary(hidden_dim, self.lstm_dim)
+        if self.landmarks:
+            self.landmark_attention = LandmarkAttention(entity_dim, hidden_dim)
         fusion_in = self.agent_graph.output_dim + (self.lstm_dim if opponent_graph else 0)
+        fusion_in += hidden_dim if self.landmarks else 0
         self.fusion = mlp(fusion_in, hidden_dim)
         self.communication = TeamCommunication(hidden_dim, n_heads=n_heads, n_hops=n_hops)
 
@@ -147,16 +170,32 @@ class RGRExtractor(BaseFeaturesExtractor):
         if self.opponent_graph:
             self.predictor.reset_parameters()
 
+    def _landmark_summary(self, observations: dict[str, th.Tensor], h_self: th.Tensor) -> th.Tensor:
+        """``h^l`` ``(R, d)`` of the landmark table ``(R, L, F_e)``; zero without a table, as with all landmarks absent.
+
+        :param observations: the layout's keys, the landmark ones optional
+        :param h_self: ``(R, d)`` the agents' own encodings
+        """
+        table = observations.get(layout.LANDMARKS)
+        if table is None or table.shape[1] == 0:
+            return h_self.new_zeros(h_self.shape[0], self.hidden_dim)
+        mask = observations[layout.LANDMARKS_MASK]
+        table = _zero_absent(table, mask)
+        if self.nearest_landmarks is not None and table.shape[1] > self.nearest_landmarks:
+            table, mask, _ = nearest_entities(table, mask, self.nearest_landmarks)
+        return self.landmark_attention(h_self, table, mask)
+
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """
-        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...
+        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...,
+            optionally ``landmarks`` ``(R, L, F_e)`` and ``landmarks_mask`` ``(R, L)``
         :return: ``[m, h^c]`` of shape ``(R, 2 d)``
         """
         return self.forward_with_predictions(observations)[0]
 
     def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        :param observations: the layout's keys with ``R = B * N`` rows, teams contiguous
+        :param observations: the layout's keys with ``R = B * N`` rows, teams contiguous (the landmark ones optional)
         :return: features ``(R, 2 d)`` and the predicted next opponent positions ``(R, M, 2)`` in each
             agent's frame at ``t`` (``None`` without the opponent graph; NaN in the slots that locality leaves out)
         """
@@ -201,10 +240,13 @@ class RGRExtractor(BaseFeaturesExtractor):
             # Selected opponents already come alive first, nearest first.
             if self.lstm_order == "nearest" and opponent_slots is None:
                 order_key = opponents[..., 0].square() + opponents[..., 1].square()
-            h_r = self.opponent_lstm(h_opp, opponents_mask, order_key)
-            m = self.fusion(th.cat([h_a, h_r], dim=-1))
+            fused = [h_a, self.opponent_lstm(h_opp, opponents_mask, order_key)]
         else:
-            m = self.fusion(h_a)
+            fused = [h_a]
+        if self.landmarks:
+            # h^a = [h^o, h_i]: the agent's own encoding h_i is the landmark attention's query.
+            fused.append(self._landmark_summary(observations, h_a[:, self.hidden_dim :]))
+        m = self.fusion(th.cat(fused, dim=-1) if len(fused) > 1 else h_a)
 
         n_teams = rows // n_agents
         neighbours = neighbour_matrix(

@@ -1,4 +1,4 @@
-"""The MLP baseline's features: the entity rows flattened into one vector, nearest first."""
+"""The MLP baseline's features: the entity rows (landmarks included) flattened into one vector, nearest first."""
 
 from __future__ import annotations
 
@@ -28,30 +28,33 @@ def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tens
 
 
 class EntityMLPExtractor(BaseFeaturesExtractor):
-    """``[self, allies, opponents]`` as one flat vector for a plain MLP (the ``--method mlp`` baseline).
+    """``[self, allies, opponents, landmarks]`` as one flat vector for a plain MLP (the ``--method mlp`` baseline).
 
-    Teammates and opponents are sorted nearest-first (present / alive ones first), each row followed by
-    its mask, so a slot means "the k-th nearest" rather than an arbitrary index. The number of slots is
-    fixed when the model is built (by default the training scenario's ``N - 1`` and ``M``): on another
+    Teammates, opponents and landmarks are sorted nearest-first (present / alive ones first), each row followed
+    by its mask, so a slot means "the k-th nearest" rather than an arbitrary index. The number of slots is
+    fixed when the model is built (by default the training scenario's ``N - 1``, ``M`` and ``L``): on another
     team size the nearest ones fill the slots, missing ones are zero rows with mask 0, so a trained MLP
-    still runs (without any claim that it generalises). It has no parameters; SB3's ``net_arch`` MLP
-    sits on top.
+    still runs (without any claim that it generalises); an observation without a landmark table fills the
+    landmark slots with zero rows. It has no parameters; SB3's ``net_arch`` MLP sits on top.
 
     :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
     :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
     :param opponent_slots: opponent slots (``None``: the space's ``M``)
+    :param landmark_slots: landmark slots (``None``: the space's ``L``, 0 without a landmark table)
     """
 
     def __init__(self, observation_space: spaces.Dict, ally_slots: int | None = None,
-                 opponent_slots: int | None = None):
+                 opponent_slots: int | None = None, landmark_slots: int | None = None):
         n_agents, n_opponents = layout.check_space(observation_space)
         self.ally_slots = n_agents - 1 if ally_slots is None else ally_slots
         self.opponent_slots = n_opponents if opponent_slots is None else opponent_slots
-        if self.ally_slots < 0 or self.opponent_slots < 1:
-            raise ValueError(f"need ally_slots >= 0 and opponent_slots >= 1, got {ally_slots}, {opponent_slots}")
+        self.landmark_slots = layout.landmark_count(observation_space) if landmark_slots is None else landmark_slots
+        if self.ally_slots < 0 or self.opponent_slots < 1 or self.landmark_slots < 0:
+            raise ValueError(f"need ally_slots >= 0, opponent_slots >= 1 and landmark_slots >= 0, got {ally_slots}, "
+                             f"{opponent_slots}, {landmark_slots}")
         self_dim = observation_space[layout.SELF].shape[0]
         self.entity_dim = observation_space[layout.OPPONENTS].shape[1]
-        features = self_dim + (self.ally_slots + self.opponent_slots) * (self.entity_dim + 1)
+        features = self_dim + (self.ally_slots + self.opponent_slots + self.landmark_slots) * (self.entity_dim + 1)
         super().__init__(observation_space, features_dim=features)
 
     def reset_parameters(self) -> None:
@@ -62,7 +65,8 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
 
     def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, None]:
         """
-        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...
+        :param observations: the layout's keys, ``self`` ``(R, F_s)``, ``allies`` ``(R, N - 1, F_e)``, ...,
+            ``landmarks`` ``(R, L, F_e)`` optional
         :return: ``(R, features_dim)`` and no opponent predictions
         """
         self_obs = observations[layout.SELF]
@@ -70,8 +74,13 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         for key, mask_key, slots in (
             (layout.ALLIES, layout.ALLIES_MASK, self.ally_slots),
             (layout.OPPONENTS, layout.OPPONENTS_MASK, self.opponent_slots),
+            (layout.LANDMARKS, layout.LANDMARKS_MASK, self.landmark_slots),
         ):
             if slots == 0:
+                continue
+            if key not in observations:
+                # A model with landmark slots on an env without landmarks: every slot absent.
+                parts.append(self_obs.new_zeros(self_obs.shape[0], slots * (self.entity_dim + 1)))
                 continue
             rows, mask = nearest_slots(observations[key], observations[mask_key], slots)
             parts.append(th.cat([rows, mask[..., None]], dim=-1).flatten(1))
@@ -91,11 +100,13 @@ class EntityMLPCriticExtractor(EntityMLPExtractor):
     :param features_dim: output width (the policy extractor's)
     :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
     :param opponent_slots: opponent slots (``None``: the space's ``M``)
+    :param landmark_slots: landmark slots (``None``: the space's ``L``, 0 without a landmark table)
     """
 
     def __init__(self, observation_space: spaces.Dict, features_dim: int, ally_slots: int | None = None,
-                 opponent_slots: int | None = None):
-        super().__init__(observation_space, ally_slots=ally_slots, opponent_slots=opponent_slots)
+                 opponent_slots: int | None = None, landmark_slots: int | None = None):
+        super().__init__(observation_space, ally_slots=ally_slots, opponent_slots=opponent_slots,
+                         landmark_slots=landmark_slots)
         flat_dim = self._features_dim
         self._features_dim = features_dim
         self.linear = th.nn.Linear(flat_dim, features_dim)

@@ -14,7 +14,18 @@ Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
                                      one step and (with overwhelming probability) different otherwise,
                                      so a policy can prove that a minibatch row group is one team.
 
-An entity row (teammate or opponent) has these columns, all in the agent's frame:
+Two optional keys hold the static entities of the world (obstacles, a base, ...), the landmarks; a space has
+both or neither (:func:`make_space` adds them when ``n_landmarks > 0``):
+
+``landmarks``       ``(L, F_e)``     landmark rows in a fixed slot order, entity rows (``VEL`` zero: they
+                                     do not move; task extras zero), :func:`landmark_rows` builds them
+``landmarks_mask``  ``(L,)``         1.0 for a present landmark, 0.0 for a padded one (row zero)
+
+Without them (every task of this project, every model saved before they existed) the policies compute what
+they always did; a policy built on a space with landmarks reads them (and takes an observation without them
+as one whose landmarks are all absent).
+
+An entity row (teammate, opponent or landmark) has these columns, all in the agent's frame:
 
 ``[0:2]`` ``POS``        position relative to the agent (entity minus agent)
 ``[2:4]`` ``VEL``        velocity (world frame, not relative)
@@ -28,8 +39,8 @@ what a policy needs to find "the nearest one" without learning a square root; :f
 them from the position and velocity columns, for the tasks of this project and for adapters alike.
 Only the first four columns are required by the policies (``F_e >= 4``; any extra column is a feature).
 
-The team size ``N`` is ``allies.shape[0] + 1`` and the number of opponents ``M`` is
-``opponents.shape[0]``; the weights of a policy never depend on either.
+The team size ``N`` is ``allies.shape[0] + 1``, the number of opponents ``M`` is ``opponents.shape[0]`` and that
+of landmarks ``L`` is ``landmarks.shape[0]``; the weights of a policy never depend on any of them.
 """
 
 from __future__ import annotations
@@ -44,6 +55,10 @@ OPPONENTS = "opponents"
 OPPONENTS_MASK = "opponents_mask"
 TEAM = "team"
 KEYS = (SELF, ALLIES, ALLIES_MASK, OPPONENTS, OPPONENTS_MASK, TEAM)
+LANDMARKS = "landmarks"
+LANDMARKS_MASK = "landmarks_mask"
+LANDMARK_KEYS = (LANDMARKS, LANDMARKS_MASK)
+"""The optional keys of the static entities."""
 
 POS = slice(0, 2)
 VEL = slice(2, 4)
@@ -57,26 +72,33 @@ ENTITY_DIM = 7
 TEAM_KEY_RANGE = 2**24
 
 
-def make_space(n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = ENTITY_DIM) -> spaces.Dict:
+def make_space(
+    n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = ENTITY_DIM, n_landmarks: int = 0
+) -> spaces.Dict:
     """Build the observation space of one agent.
 
     :param n_agents: team size ``N`` (>= 1)
     :param n_opponents: number of opponent slots ``M`` (>= 1)
     :param self_dim: features of the agent's own state (>= 2, position first)
-    :param entity_dim: features of a teammate or opponent row (>= 2, relative position first; the tasks
+    :param entity_dim: features of a teammate, opponent or landmark row (>= 2, relative position first; the tasks
         of this project use :data:`ENTITY_DIM` plus their extras)
+    :param n_landmarks: landmark slots ``L``; with 0 the space has no landmark keys (the space of before landmarks)
     """
+    if n_landmarks < 0:
+        raise ValueError(f"n_landmarks must be >= 0, got {n_landmarks}")
     inf = np.float32(np.inf)
-    return spaces.Dict(
-        {
-            SELF: spaces.Box(-inf, inf, (self_dim,), np.float32),
-            ALLIES: spaces.Box(-inf, inf, (n_agents - 1, entity_dim), np.float32),
-            ALLIES_MASK: spaces.Box(0.0, 1.0, (n_agents - 1,), np.float32),
-            OPPONENTS: spaces.Box(-inf, inf, (n_opponents, entity_dim), np.float32),
-            OPPONENTS_MASK: spaces.Box(0.0, 1.0, (n_opponents,), np.float32),
-            TEAM: spaces.Box(0.0, inf, (2,), np.float32),
-        }
-    )
+    tables = {
+        SELF: spaces.Box(-inf, inf, (self_dim,), np.float32),
+        ALLIES: spaces.Box(-inf, inf, (n_agents - 1, entity_dim), np.float32),
+        ALLIES_MASK: spaces.Box(0.0, 1.0, (n_agents - 1,), np.float32),
+        OPPONENTS: spaces.Box(-inf, inf, (n_opponents, entity_dim), np.float32),
+        OPPONENTS_MASK: spaces.Box(0.0, 1.0, (n_opponents,), np.float32),
+        TEAM: spaces.Box(0.0, inf, (2,), np.float32),
+    }
+    if n_landmarks > 0:
+        tables[LANDMARKS] = spaces.Box(-inf, inf, (n_landmarks, entity_dim), np.float32)
+        tables[LANDMARKS_MASK] = spaces.Box(0.0, 1.0, (n_landmarks,), np.float32)
+    return spaces.Dict(tables)
 
 
 def check_space(space: spaces.Space) -> tuple[int, int]:
@@ -91,7 +113,21 @@ def check_space(space: spaces.Space) -> tuple[int, int]:
         raise ValueError(f"allies {allies} and opponents {opponents} must be (rows, F_e) tables with equal F_e")
     if space[SELF].shape[0] < 2 or opponents[1] < 4:
         raise ValueError("self rows need at least a 2-D position and entity rows a position and a velocity")
+    present = [k for k in LANDMARK_KEYS if k in space.spaces]
+    if present and len(present) != len(LANDMARK_KEYS):
+        raise ValueError(f"a space with landmarks needs both of {LANDMARK_KEYS}, it has only {present}")
+    if present:
+        rows, mask = space[LANDMARKS].shape, space[LANDMARKS_MASK].shape
+        if len(rows) != 2 or rows[1] != opponents[1] or mask != rows[:1]:
+            raise ValueError(f"landmarks {rows} must be an (L, F_e) table with the opponents' F_e={opponents[1]} and "
+                             f"landmarks_mask {mask} its (L,) mask")
     return allies[0] + 1, opponents[0]
+
+
+def landmark_count(space: spaces.Space) -> int:
+    """Landmark slots ``L`` of a space of the layout, 0 when it has no landmark table."""
+    check_space(space)
+    return space[LANDMARKS].shape[0] if LANDMARKS in space.spaces else 0
 
 
 def entity_rows(
@@ -120,6 +156,25 @@ def entity_rows(
     if mask is not None:
         rows *= np.asarray(mask, dtype=np.float32)[..., None]
     return rows
+
+
+def landmark_rows(
+    positions: np.ndarray, agent_pos: np.ndarray, mask: np.ndarray | None = None, entity_dim: int = ENTITY_DIM
+) -> np.ndarray:
+    """Landmark rows of the layout from world positions: :func:`entity_rows` of the positions relative to the agent,
+    velocity zero (landmarks are static) and task extras zero.
+
+    :param positions: ``(..., L, 2)`` landmark positions, world frame
+    :param agent_pos: ``(..., 2)`` the observing agent's position, world frame
+    :param mask: ``(..., L)``, 0 for absent landmarks, whose rows come out all zero (``None``: all present)
+    :param entity_dim: width ``F_e`` of the rows (the space's, >= :data:`ENTITY_DIM`; the columns past it are zero)
+    :return: ``(..., L, entity_dim)`` float32
+    """
+    if entity_dim < ENTITY_DIM:
+        raise ValueError(f"landmark rows have at least the {ENTITY_DIM} columns of an entity row, got {entity_dim}")
+    rel = np.asarray(positions, dtype=np.float32) - np.asarray(agent_pos, dtype=np.float32)[..., None, :]
+    extras = np.zeros((*rel.shape[:-1], entity_dim - ENTITY_DIM), np.float32) if entity_dim > ENTITY_DIM else None
+    return entity_rows(rel, np.zeros_like(rel), mask, extras)
 
 
 def fill_distances(rows: np.ndarray) -> np.ndarray:

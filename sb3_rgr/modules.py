@@ -121,6 +121,36 @@ class AgentGraphReasoning(nn.Module):
         return th.cat([h_o, h_self], dim=-1)
 
 
+class LandmarkAttention(nn.Module):
+    """Landmark summary ``h^l_i``: agent ``i`` attends over its present landmarks in the form of eq 3-5.
+
+    ``h_l,k = g_l(s_l,k)``, ``e_ik = <h_i, h_l,k> / sqrt(d)`` with the agent's own encoding ``h_i`` (that of
+    :class:`AgentGraphReasoning`) as the query, ``a_ik`` the softmax over the present landmarks and
+    ``h^l_i = sum_k a_ik h_l,k``. It is exactly zero when no landmark is present: the masked softmax gives
+    all-zero weights, so fully masked landmarks contribute what no landmark table does.
+
+    :param entity_dim: ``F_e``
+    :param hidden_dim: ``d``
+    """
+
+    def __init__(self, entity_dim: int, hidden_dim: int):
+        super().__init__()
+        self.encoder = mlp(entity_dim, hidden_dim)
+        self.scale = 1.0 / math.sqrt(hidden_dim)
+
+    def forward(self, h_self: th.Tensor, landmarks: th.Tensor, landmarks_mask: th.Tensor) -> th.Tensor:
+        """
+        :param h_self: ``(R, d)`` the agents' own encodings
+        :param landmarks: ``(R, L, F_e)`` with ``L >= 1``
+        :param landmarks_mask: ``(R, L)``
+        :return: ``h^l`` of shape ``(R, d)``
+        """
+        h_land = self.encoder(landmarks)
+        scores = (h_self[:, None, :] * h_land).sum(dim=-1) * self.scale
+        weights = masked_softmax(scores, landmarks_mask)
+        return (weights[..., None] * h_land).sum(dim=1)
+
+
 class OpponentGraphReasoning(nn.Module):
     """Opponent relation graph (eq 6) in agent ``i``'s frame.
 

@@ -21,7 +21,8 @@ from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 
 CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "lstm_order",
-                  "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents")
+                  "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "landmarks",
+                  "nearest_landmarks")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -42,6 +43,11 @@ class TeamPolicy(ActorCriticPolicy):
     :param lr_schedule: learning-rate schedule
     :param kwargs: :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
+
+    BEFORE_LANDMARKS: dict[str, Any] = {}
+    """The :meth:`size_kwargs` that say "no landmarks": a model file whose ``policy_kwargs`` lack them was written
+    before landmarks existed, so :meth:`~sb3_rgr.rgr_ppo.RGRPPO.load_for_env` rebuilds it with these even on an env
+    with a landmark table."""
 
     def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule: Schedule,
                  **kwargs: Any):
@@ -83,14 +89,16 @@ class TeamPolicy(ActorCriticPolicy):
 
         SB3 adds the batch axis of every key with ``reshape((-1, *shape))``; numpy cannot infer ``-1`` for the
         ``allies`` table of shape ``(N - 1, F_e) = (0, F_e)``, which has no elements whatever the batch size.
-        The number of rows comes from the ``self`` key instead, which always has some.
+        The number of rows comes from the ``self`` key instead, which always has some. Keys that the policy's
+        space lacks (a landmark table, for a model built without landmarks) are left out: the policy never reads them.
 
         :param observation: one agent's observation or a batch of rows (a VecEnv step)
         :return: the observation as tensors on the policy's device, and whether it was a batch
         """
         if not isinstance(observation, dict):
             return super().obs_to_tensor(observation)
-        arrays = {key: np.array(value) for key, value in observation.items()}
+        known = self.observation_space.spaces  # type: ignore[attr-defined]
+        arrays = {key: np.array(value) for key, value in observation.items() if key in known}
         vectorized = any([is_vectorized_observation(arrays[key], self.observation_space[key]) for key in arrays])
         n_rows = len(arrays[layout.SELF]) if vectorized else 1
         batch = {key: value.reshape((n_rows, *self.observation_space[key].shape)) for key, value in arrays.items()}
@@ -179,17 +187,28 @@ class RGRPolicy(TeamPolicy):
     :param relation_residual: the opponent relation graph adds each opponent's own encoding back to its message
     :param nearest_allies: locality: the teammates each agent reasons over and hears, nearest first (``None``: all)
     :param nearest_opponents: locality: the opponents each agent reasons over, nearest first (``None``: all)
+    :param landmarks: the extractors' landmark branch (``None``: when the observation space has a landmark table;
+        decided here and saved, so a model keeps its parameters on an env with or without landmarks)
+    :param nearest_landmarks: locality: the landmarks each agent attends to, nearest first (``None``: all)
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
+    :param critic_features: the value function's extractor: ``"graph"`` (one like the policy's) or ``"mlp"``
+        (:class:`~sb3_rgr.flat.EntityMLPCriticExtractor`, needs ``share_features_extractor=False``)
+    :param critic_ally_slots: teammate slots of the ``"mlp"`` critic (``None``: the space's ``N - 1``)
+    :param critic_opponent_slots: opponent slots of the ``"mlp"`` critic (``None``: the space's ``M``)
+    :param critic_landmark_slots: landmark slots of the ``"mlp"`` critic (``None``: the space's ``L`` with
+        ``landmarks``, else 0)
     :param features_extractor_class: the extractor (an :class:`RGRExtractor` subclass)
-    :param features_extractor_kwargs: further extractor arguments (not the eleven above)
+    :param features_extractor_kwargs: further extractor arguments (not the thirteen above)
     :param share_features_extractor: one extractor for actor and critic; when ``False`` the
         predictions come from the actor's extractor
     :param optimizer_class: the optimizer
     :param optimizer_kwargs: its arguments (``None`` with Adam: ``eps=1e-5`` as in SB3, and the fused kernel)
     :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
+
+    BEFORE_LANDMARKS = dict(landmarks=False, critic_landmark_slots=0)
 
     def __init__(
         self,
@@ -210,10 +229,13 @@ class RGRPolicy(TeamPolicy):
         relation_residual: bool = False,
         nearest_allies: int | None = None,
         nearest_opponents: int | None = None,
+        landmarks: bool | None = None,
+        nearest_landmarks: int | None = None,
         critic_opponent_graph: bool | None = None,
         critic_features: str = "graph",
         critic_ally_slots: int | None = None,
         critic_opponent_slots: int | None = None,
+        critic_landmark_slots: int | None = None,
         features_extractor_class: type[RGRExtractor] = RGRExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         share_features_extractor: bool = True,
@@ -237,6 +259,8 @@ class RGRPolicy(TeamPolicy):
             relation_residual=relation_residual,
             nearest_allies=nearest_allies,
             nearest_opponents=nearest_opponents,
+            landmarks=layout.landmark_count(observation_space) > 0 if landmarks is None else landmarks,
+            nearest_landmarks=nearest_landmarks,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:
@@ -250,9 +274,11 @@ class RGRPolicy(TeamPolicy):
         if critic_features == "mlp":
             # Fixed here and saved, like the MLP baseline's, so a model moved to another team size keeps them.
             n_agents, n_opponents = layout.check_space(observation_space)
+            n_landmarks = layout.landmark_count(observation_space) if self.extractor_sizes["landmarks"] else 0
             self.critic_slots = dict(
                 critic_ally_slots=n_agents - 1 if critic_ally_slots is None else critic_ally_slots,
                 critic_opponent_slots=n_opponents if critic_opponent_slots is None else critic_opponent_slots,
+                critic_landmark_slots=n_landmarks if critic_landmark_slots is None else critic_landmark_slots,
             )
         if net_arch is None:
             net_arch = dict(pi=[hidden_dim], vf=[hidden_dim])
@@ -277,13 +303,14 @@ class RGRPolicy(TeamPolicy):
         return self.extractor_sizes["opponent_graph"]
 
     def size_kwargs(self) -> dict[str, Any]:
-        return dict(self.critic_slots)
+        return dict(self.critic_slots, landmarks=self.extractor_sizes["landmarks"])
 
     def _build(self, lr_schedule: Schedule) -> None:
         if self.critic_features == "mlp":
             self.vf_features_extractor = EntityMLPCriticExtractor(
                 self.observation_space, self.features_dim, ally_slots=self.critic_slots["critic_ally_slots"],
                 opponent_slots=self.critic_slots["critic_opponent_slots"],
+                landmark_slots=self.critic_slots["critic_landmark_slots"],
             )
         elif self.critic_opponent_graph != self.opponent_graph:
             # Replaced before SB3's _build, which initialises the modules and builds the optimizer over them.
@@ -307,7 +334,7 @@ class RGRPolicy(TeamPolicy):
 class EntityMLPPolicy(TeamPolicy):
     """The MLP baseline: plain shared-parameter PPO over the flattened entity rows (no graph, no communication).
 
-    :class:`~sb3_rgr.flat.EntityMLPExtractor` flattens ``[self, allies, opponents]`` nearest-first and SB3's
+    :class:`~sb3_rgr.flat.EntityMLPExtractor` flattens ``[self, allies, opponents, landmarks]`` nearest-first and SB3's
     ``net_arch`` MLP (default two layers of 64, tanh, orthogonal init) feeds the action and value heads.
 
     :param observation_space: a Dict space of :mod:`sb3_rgr.layout`
@@ -316,8 +343,12 @@ class EntityMLPPolicy(TeamPolicy):
     :param net_arch: hidden layers (``None``: ``[64, 64]`` for the actor and the critic each, as SB3's MlpPolicy)
     :param ally_slots: teammate slots of the flat vector (``None``: the training scenario's ``N - 1``)
     :param opponent_slots: opponent slots (``None``: the training scenario's ``M``)
+    :param landmark_slots: landmark slots, nearest first (``None``: the training scenario's ``L``, 0 without a
+        landmark table)
     :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
+
+    BEFORE_LANDMARKS = dict(landmark_slots=0)
 
     def __init__(
         self,
@@ -327,6 +358,7 @@ class EntityMLPPolicy(TeamPolicy):
         net_arch: list[int] | dict[str, list[int]] | None = None,
         ally_slots: int | None = None,
         opponent_slots: int | None = None,
+        landmark_slots: int | None = None,
         **kwargs: Any,
     ):
         n_agents, n_opponents = layout.check_space(observation_space)
@@ -334,6 +366,7 @@ class EntityMLPPolicy(TeamPolicy):
         self.slots = dict(
             ally_slots=n_agents - 1 if ally_slots is None else ally_slots,
             opponent_slots=n_opponents if opponent_slots is None else opponent_slots,
+            landmark_slots=layout.landmark_count(observation_space) if landmark_slots is None else landmark_slots,
         )
         kwargs.pop("features_extractor_class", None)
         kwargs.pop("features_extractor_kwargs", None)

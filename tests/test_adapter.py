@@ -59,6 +59,55 @@ def test_simple_tag_observations_follow_the_layout():
         np.testing.assert_allclose(o[layout.OPPONENTS][:, layout.DIR], prey_rel / dist[:, None], atol=1e-5)
         assert np.all(o[layout.OPPONENTS_MASK] == 1) and np.all(o[layout.ALLIES_MASK] == 1)
         assert adapter.observation_space(f"adversary_{i}").contains(o)
+        # The obstacles are the landmarks: their rows' positions are mpe2's landmark columns of the observation.
+        flat = adapter.env.unwrapped.observe(f"adversary_{i}")
+        np.testing.assert_array_equal(o[layout.LANDMARKS][:, layout.POS], flat[4:8].reshape(2, 2))
+        obstacles = [lm.state.p_pos - me.state.p_pos for lm in world(adapter).landmarks]
+        np.testing.assert_allclose(o[layout.LANDMARKS][:, layout.POS], obstacles, atol=1e-6)
+        rows = layout.entity_rows(flat[4:8].reshape(2, 2), np.zeros((2, 2)))
+        np.testing.assert_array_equal(o[layout.LANDMARKS], rows)
+        np.testing.assert_allclose(o[layout.LANDMARKS], layout.landmark_rows(
+            [lm.state.p_pos for lm in world(adapter).landmarks], me.state.p_pos), atol=1e-6)
+        assert np.all(o[layout.LANDMARKS][:, layout.VEL] == 0) and np.all(o[layout.LANDMARKS_MASK] == 1)
+
+
+def test_the_obstacles_can_be_dropped_for_a_run_without_landmarks():
+    runs = []
+    for landmarks in (True, False):
+        adapter = simple_tag_adapter(num_obstacles=3, landmarks=landmarks)
+        assert layout.landmark_count(adapter.observation_space("adversary_0")) == (3 if landmarks else 0)
+        obs, _ = adapter.reset(seed=5)
+        for _ in range(3):
+            obs, *_ = adapter.step({a: 4 for a in adapter.agents})
+        runs.append(obs)
+    with_table, dropped = runs
+    for agent, o in dropped.items():
+        assert set(o) == set(layout.KEYS)  # the same world, observed without its obstacles
+        assert all(np.array_equal(o[key], with_table[agent][key]) for key in layout.KEYS)
+    assert layout.LANDMARKS not in simple_tag_adapter(num_obstacles=0).observation_space("adversary_0").spaces
+
+
+@pytest.mark.parametrize("policy,kwargs", [
+    ("RGRPolicy", dict(hidden_dim=8, share_features_extractor=False, critic_features="mlp")),
+    ("RGRPolicy", dict(hidden_dim=8, opponent_graph=False)),
+    ("EntityMLPPolicy", dict(net_arch=[16])),
+])
+def test_rgrppo_trains_on_simple_tag_with_its_landmarks(policy, kwargs):
+    env = supersuit_vec_env(simple_tag_adapter(max_cycles=10), n_envs=2, seed=0)
+    model = RGRPPO(policy, env, n_steps=10, batch_size=15, n_epochs=2, seed=0, device="cpu", policy_kwargs=kwargs)
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.learn(2 * 60)  # two updates
+    after = model.policy.state_dict()
+    assert model._n_updates == 4 and len(model.ep_info_buffer) > 0
+    assert all(th.isfinite(v).all() for v in after.values())
+    if policy == "RGRPolicy":
+        landmark_params = [k for k in before if "landmark_attention" in k]
+        assert landmark_params and all(not th.equal(before[k], after[k]) for k in landmark_params)
+    else:
+        # The flat vector ends with the two landmark slots; the first layer's weights on them are trained.
+        width = 2 * (layout.ENTITY_DIM + 1)
+        first = "mlp_extractor.policy_net.0.weight"
+        assert not th.equal(before[first][:, -width:], after[first][:, -width:])
 
 
 def test_the_other_team_is_driven_inside_and_time_limits_are_flagged():

@@ -433,6 +433,9 @@ class RGRPPO(PPO):
         policy_kwargs.pop("device", None)
         if "policy_kwargs" in kwargs and kwargs.pop("policy_kwargs") != policy_kwargs:
             raise ValueError(f"the given policy_kwargs differ from the saved ones: {policy_kwargs}")
+        # A file written before landmarks existed has no landmark kwargs: its policy has no landmark parameter
+        # even where the new env has a landmark table.
+        policy_kwargs = {**getattr(data["policy_class"], "BEFORE_LANDMARKS", {}), **policy_kwargs}
         if isinstance(path, io.BufferedIOBase):
             path.seek(0)
         model = cls(data["policy_class"], env, policy_kwargs=policy_kwargs, **kwargs)
