@@ -2,10 +2,13 @@
 ``simple_tag_v3`` on mpe2 1.1, whichever is installed: :func:`sb3_rgr.adapters.simple_tag_module`).
 
 The adversaries are the learning team; the good agents flee by a scripted rule inside the adapter
-(or move at random). SuperSuit turns the adapter into an SB3 VecEnv, exactly as for any PettingZoo
-parallel env that follows (or is adapted to) the entity layout.
+(or move at random). The obstacles are the layout's landmarks, which the policy reads; ``--no-landmarks``
+drops them from the observation (the same world, the comparable run without landmarks). SuperSuit turns the
+adapter into an SB3 VecEnv, exactly as for any PettingZoo parallel env that follows (or is adapted to) the
+entity layout.
 
     python examples/simple_tag_adapter.py --total-timesteps 200000
+    python examples/simple_tag_adapter.py --total-timesteps 200000 --no-landmarks
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 import torch as th
 import tyro
 
-from sb3_rgr.adapters import simple_tag_adapter, supersuit_vec_env
+from sb3_rgr.adapters import FlatLayoutAdapter, simple_tag_adapter, supersuit_vec_env
 from sb3_rgr.rgr_ppo import RGRPPO
 
 
@@ -33,7 +36,9 @@ class Args:
     num_good: int = 1
     """good agents: the scripted opponents"""
     num_obstacles: int = 2
-    """obstacles (the entity layout has no slot for them: they are dropped from the observation)"""
+    """obstacles: the landmarks of the entity layout (static entities, one row each)"""
+    landmarks: bool = True
+    """observe the obstacles as the landmark table (--no-landmarks drops them: the run without landmarks)"""
     max_cycles: int = 25
     """episode length"""
     prey: str = "flee"
@@ -52,12 +57,14 @@ class Args:
     """where the model zip goes"""
 
 
+def make_adapter(args: Args) -> FlatLayoutAdapter:
+    return simple_tag_adapter(args.num_good, args.num_adversaries, args.num_obstacles, args.max_cycles, args.prey,
+                              landmarks=args.landmarks)
+
+
 def evaluate(model: RGRPPO | None, args: Args, seed: int) -> float:
     """Mean episode return of the team (deterministic policy, or uniformly random when ``model`` is None)."""
-    env = supersuit_vec_env(
-        simple_tag_adapter(args.num_good, args.num_adversaries, args.num_obstacles, args.max_cycles, args.prey),
-        n_envs=16, seed=seed,
-    )
+    env = supersuit_vec_env(make_adapter(args), n_envs=16, seed=seed)
     rng = np.random.default_rng(seed)
     obs, returns = env.reset(), []
     n = args.num_adversaries
@@ -74,9 +81,9 @@ def evaluate(model: RGRPPO | None, args: Args, seed: int) -> float:
 def main(args: Args) -> None:
     th.set_num_threads(1)
     method = "cpf-rgr" if args.opponent_graph else "transfer"
-    run_name = f"simple-tag__{method}__{args.seed}__{int(time.time())}"
-    adapter = simple_tag_adapter(args.num_good, args.num_adversaries, args.num_obstacles, args.max_cycles, args.prey)
-    env = supersuit_vec_env(adapter, n_envs=args.n_envs)
+    landmarks = "landmarks" if args.landmarks and args.num_obstacles else "no-landmarks"
+    run_name = f"simple-tag__{method}__{landmarks}__{args.seed}__{int(time.time())}"
+    env = supersuit_vec_env(make_adapter(args), n_envs=args.n_envs)
     model = RGRPPO(
         "RGRPolicy", env, learning_rate=args.learning_rate, n_steps=args.n_steps, seed=args.seed, verbose=1,
         policy_kwargs=dict(opponent_graph=args.opponent_graph),
