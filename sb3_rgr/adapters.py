@@ -13,7 +13,8 @@ VecEnv that :class:`~sb3_rgr.rgr_ppo.RGRPPO` trains on (:func:`supersuit_vec_env
 :func:`simple_tag_adapter` applies it to mpe2's ``simple_tag`` (``simple_tag_v4`` of mpe2 1.2, else
 ``simple_tag_v3`` of mpe2 1.1; :func:`simple_tag_module`): the adversaries learn, the good agents (the
 opponents) flee by a scripted rule or move at random; its obstacles are the landmarks (or dropped, for a run
-without them).
+without them). :func:`chase_actions` (:func:`chase_policy` on the flat observation) is the scripted adversary team
+a learned one is measured against: every adversary moves straight at the nearest good agent.
 """
 
 from __future__ import annotations
@@ -284,6 +285,40 @@ def flee_policy(num_good: int, num_adversaries: int, num_obstacles: int) -> Othe
         return int(np.argmax(MOVES[1:] @ desired) + 1)
 
     return act
+
+
+def _move_toward(direction: np.ndarray) -> np.ndarray:
+    """The discrete MPE move (1-4) most aligned with each ``(..., 2)`` direction (ties: the first of -x, +x, -y,
+    +y). The moves are axis-aligned, so this steps along the larger component of the direction."""
+    return np.argmax(np.asarray(direction) @ MOVES[1:].T, axis=-1) + 1
+
+
+def chase_policy(num_good: int, num_adversaries: int, num_obstacles: int) -> OtherPolicy:
+    """Scripted adversary of simple_tag: move straight at the nearest good agent (obstacles ignored). Reads an
+    adversary's own flat observation ``[self_vel, self_pos, landmarks, other_agent_rel_pos (adversaries without
+    itself, then good agents), good_vel]``; :func:`chase_actions` is the same rule on the entity layout."""
+    good = 4 + 2 * num_obstacles + 2 * (num_adversaries - 1)
+
+    def act(agent: str, obs: np.ndarray, rng: np.random.Generator) -> int:
+        prey = np.asarray(obs[good : good + 2 * num_good]).reshape(num_good, 2)
+        return int(_move_toward(prey[np.argmin(np.linalg.norm(prey, axis=1))]))
+
+    return act
+
+
+def chase_actions(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """The scripted chaser on a batch of entity-layout observations (e.g. a VecEnv's): every row moves straight at
+    its nearest alive opponent (no-op when none is alive). The baseline a learned simple_tag team must beat.
+
+    :param obs: the layout's Dict with a leading batch axis (``opponents`` ``(B, M, F_e)``, ``opponents_mask``
+        ``(B, M)``)
+    :return: ``(B,)`` discrete actions
+    """
+    rel = np.asarray(obs[layout.OPPONENTS])[..., layout.POS]
+    alive = np.asarray(obs[layout.OPPONENTS_MASK]) > 0
+    dist = np.where(alive, np.linalg.norm(rel, axis=-1), np.inf)
+    nearest = np.take_along_axis(rel, np.argmin(dist, axis=-1)[:, None, None], axis=1)[:, 0]
+    return np.where(alive.any(axis=-1), _move_toward(nearest), 0)
 
 
 def simple_tag_adapter(
