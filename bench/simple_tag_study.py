@@ -61,8 +61,9 @@ def load_example() -> ModuleType:
 class Args:
     seeds: tuple[int, ...] = (0, 1, 2)
     """seeds of every learned row"""
-    env_steps: int = 40_960
-    """training budget of every run in env steps (20 rollouts of 32 x 64; chosen by the pilot, docs/plugin.md)"""
+    env_steps: int = 61_440
+    """training budget of every run in env steps (30 rollouts of 32 x 64; the pilot and the reason: docs/plugin.md,
+    "Learning on simple_tag")"""
     n_envs: int = 32
     """training copies of simple_tag (the recipe's)"""
     n_steps: int = 64
@@ -128,24 +129,30 @@ def load_result(path: Path, run: Any) -> dict[str, Any] | None:
     return result
 
 
+def run_order(seeds: tuple[int, ...]) -> list[tuple[str, bool, int]]:
+    """The runs in the order of the acceptance: the two CPF-RGR rows seed by seed, then TRANSFER and MLP seed by
+    seed, so a study cut short has the comparison of issue 21 first."""
+    first, rest = ROWS[:2], ROWS[2:]
+    return [(m, lm, s) for rows in (first, rest) for s in seeds for m, lm in rows]
+
+
 def train_runs(args: Args, example: ModuleType) -> None:
     """Every missing (row, seed) run, one at a time."""
-    for seed in args.seeds:
-        for method, landmarks in ROWS:
-            run = run_args(args, example, method, landmarks, seed)
-            path = result_path(args, method, landmarks, seed)
-            if load_result(path, run) is not None:
-                print(f"skip {path.name}: done", flush=True)
-                continue
-            start = time.perf_counter()
-            if args.in_process:
-                example.main(run)
-            else:
-                # One process per run: a clean torch state and a CPU time that is the run's own.
-                cmd = [sys.executable, str(EXAMPLE), *cli_flags(run, example)]
-                print("$", " ".join(cmd), flush=True)
-                subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, "WANDB_MODE": "disabled"})
-            print(f"{path.name}: {time.perf_counter() - start:.0f} s wall", flush=True)
+    for method, landmarks, seed in run_order(args.seeds):
+        run = run_args(args, example, method, landmarks, seed)
+        path = result_path(args, method, landmarks, seed)
+        if load_result(path, run) is not None:
+            print(f"skip {path.name}: done", flush=True)
+            continue
+        start = time.perf_counter()
+        if args.in_process:
+            example.main(run)
+        else:
+            # One process per run: a clean torch state and a CPU time that is the run's own.
+            cmd = [sys.executable, str(EXAMPLE), *cli_flags(run, example)]
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, "WANDB_MODE": "disabled"})
+        print(f"{path.name}: {time.perf_counter() - start:.0f} s wall", flush=True)
 
 
 def baselines(args: Args, example: ModuleType) -> list[dict[str, Any]]:
