@@ -61,9 +61,9 @@ def load_example() -> ModuleType:
 class Args:
     seeds: tuple[int, ...] = (0, 1, 2)
     """seeds of every learned row"""
-    env_steps: int = 61_440
-    """training budget of every run in env steps (30 rollouts of 32 x 64; the pilot and the reason: docs/plugin.md,
-    "Learning on simple_tag")"""
+    env_steps: int = 81_920
+    """training budget of every run in env steps (40 rollouts of 32 x 64, where the pilot's catches flattened:
+    docs/plugin.md, "Learning on simple_tag")"""
     n_envs: int = 32
     """training copies of simple_tag (the recipe's)"""
     n_steps: int = 64
