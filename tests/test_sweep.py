@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -142,6 +143,9 @@ def test_search_ends_with_a_train_command_line(tmp_path):
     (["--search", "--seeds", "0", "1"], "one method on one scenario and seed"),
     (["--resume"], "--resume needs the --name"),
     (["--name", "nothing-here", "--resume"], "is not a sweep folder"),
+    (["--study", "paper", "--", "--stage-steps", "6400"], "a study fixes its curricula and budgets"),
+    (["--study", "paper", "--", "--preset", "cpu-predator-prey"], "a study fixes its curricula and budgets"),
+    (["--report-only"], "add --resume"),
 ])
 def test_bad_input_is_one_error_line(tmp_path, args, reason):
     done = sweep("--root", str(tmp_path), *args, timeout=60)
@@ -168,42 +172,163 @@ def test_help_documents_every_option():
         assert option in done.stdout
 
 
-def test_smallest_study_writes_every_table_with_every_column_filled(tmp_path):
+SMOKE_TRAIN = ["--", "--n-envs", "8", "--n-steps", "16", "--hidden-dim", "16", "--n-minibatches", "2",
+               "--max-cycles", "20", "--eval-episodes", "20", "--eval-envs", "10"]
+
+
+def _sections(text: str) -> dict[str, str]:
+    return {block.split("\n", 1)[0]: block for block in text.split("## ")[1:]}
+
+
+def _table_rows(block: str) -> list[list[str]]:
+    lines = [line for line in block.splitlines() if line.startswith("|")][2:]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+
+
+def _section(sections: dict[str, str], prefix: str) -> list[list[str]]:
+    return _table_rows(next(v for k, v in sections.items() if k.startswith(prefix)))
+
+
+def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pending_trials(tmp_path):
     results = tmp_path / "RESULTS.md"
     done = sweep("--study", "smoke", "--seeds", "0", "--cpus", "2", "--root", str(tmp_path), "--name", "study",
-                 "--study-steps", "256", "--results", str(results), "--", "--n-envs", "8", "--n-steps", "16",
-                 "--hidden-dim", "16", "--n-minibatches", "2", "--max-cycles", "20", "--eval-episodes", "20",
-                 "--eval-envs", "10", timeout=400)
+                 "--results", str(results), *SMOKE_TRAIN, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
+    folder = tmp_path / "study"
+    # Every stage of the tiny curriculum on its own --stage-steps budget, every evaluation written once.
+    run = folder / "predator-prey__cpf-rgr__3v1-3v2-4v2__0"
+    assert sorted(p.name for p in (run / "stages").iterdir()) == ["stage1_3v1.zip", "stage2_3v2.zip", "stage3_4v2.zip"]
+    assert [h["env_steps"] for h in read_trainer_state(run / "model.zip")["history"]] == [512, 256, 256]
+    for name in ("results", "zero_shot", "final", "unseen", "generalize"):
+        assert (run / "eval" / f"{name}.json").is_file(), name
+    assert {r["scenario"] for r in json.loads((run / "eval" / "zero_shot.json").read_text())} == {"3v1", "4v2"}
+    # Every cell comes from a run folder with its config: 3 methods + the smoke study's one ablation, one seed.
+    assert len(sorted(folder.glob("*/config.json"))) == 4
+
     text = results.read_text()
-    for heading in ("## Table I: predator-prey", "## Table III: predator-prey", "## Ablations: predator-prey 3v1",
-                    "## Learning curves", "## Reading"):
-        assert heading in text
-    assert "python sweep.py --study smoke" in text and "Total wall time" in text
+    sections = _sections(text)
+    for heading in ("Table I: predator-prey", "Zero-shot: predator-prey, the 3v1 models",
+                    "One policy for every size: predator-prey", "Table III: predator-prey",
+                    "Ablations: predator-prey 3v1", "Wall time", "Learning curves", "Reading"):
+        assert any(k.startswith(heading) for k in sections), heading
+    assert "python sweep.py --study smoke" in text and "4 of 4 trials finished" in text
+    assert "pending" not in text
     # The setting is read from the trials' configs, not written in the report's code.
     assert "hidden size 16, 8 games x 16 steps per update, 4 epochs of 2 minibatches, lr 0.001 for the first 50% " \
         "of each stage, then linearly down to 0" in text
-    assert "predator-prey trains on the per-agent credit" in text
-    sections = {block.split("\n", 1)[0]: block for block in text.split("## ")[1:]}
-
-    def table_rows(block: str) -> list[list[str]]:
-        lines = [line for line in block.splitlines() if line.startswith("|")][2:]
-        return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
-
-    table_one = table_rows(sections["Table I: predator-prey"])
+    assert "predator-prey trains 3v1 (512) -> 3v2 (256) -> 4v2 (256) env steps" in text
+    table_one = _section(sections, "Table I")
     means = [r for r in table_one if r[2].startswith("**mean of")]
-    assert [r[1] for r in means] == ["CPF-RGR", "TRANSFER", "MLP"]
-    assert all(cell for r in means for cell in r[1:]), means
+    assert [r[1] for r in means] == ["CPF-RGR", "TRANSFER", "MLP"] * 2
+    assert [r[0] for r in table_one if r[0]] == ["3v1 (trained)", "4v2 (trained)"]
     assert {r[1] for r in table_one if r[2] == "-"} == {"Greedy (scripted)", "Random"}
-    table_three = table_rows(next(v for k, v in sections.items() if k.startswith("Table III")))
-    assert [r[0] for r in table_three] == ["3v1 (trained)", "3v2", "3v3", "2v1", "4v1"]
-    assert all(cell and cell != "-" for r in table_three for cell in r), table_three
-    ablations = table_rows(next(v for k, v in sections.items() if k.startswith("Ablations")))
-    assert len(ablations) == 6 and all(r[1] not in ("", "-") and r[2] not in ("", "-") for r in ablations)
+    zero_shot = _section(sections, "Zero-shot")
+    assert [r[0] for r in zero_shot] == ["CPF-RGR", "TRANSFER", "MLP", "CPF-RGR, no LSTM", "Greedy (scripted)",
+                                         "Random"]
+    assert all(cell and cell != "pending" for r in zero_shot for cell in r), zero_shot
+    header = [line for line in sections[next(k for k in sections if k.startswith("One policy"))].splitlines()
+              if line.startswith("|")][0]
+    assert "3v1 (trained)" in header and "3v2 (trained)" in header and "5v2 (beyond)" in header
+    table_three = _section(sections, "Table III")
+    assert [r[0] for r in table_three if r[0]] == ["3v1 (trained)", "3v2 (trained)", "4v2 (trained)"]
+    assert all(cell and cell != "pending" for r in table_three for cell in r[1:]), table_three
+    ablations = _section(sections, "Ablations")
+    assert [r[0] for r in ablations] == ["full CPF-RGR (stage-1 model of the curriculum trials)",
+                                         "no opponent graph (= TRANSFER, stage-1 model)", "no LSTM"]
+    assert all(r[1] not in ("", "pending") for r in ablations)
+    assert len(_section(sections, "Wall time")) == 4
     assert (tmp_path / "RESULTS_predator-prey_curves.png").stat().st_size > 1000
-    # Every cell comes from a run folder with its config: 3 methods + 4 ablations, one seed.
-    configs = sorted((tmp_path / "study").glob("*/config.json"))
-    assert len(configs) == 7
+    assert (tmp_path / "RESULTS_predator-prey_generalization.png").stat().st_size > 1000
+
+    # A trial that has not run: its cells say pending, the rest renders as before, without Ray.
+    shutil.rmtree(folder / "predator-prey__mlp__3v1-3v2-4v2__0")
+    again = sweep("--root", str(tmp_path), "--name", "study", "--resume", "--report-only", timeout=120)
+    assert again.returncode == 0, again.stderr[-3000:]
+    text = results.read_text()
+    assert "3 of 4 trials finished" in text
+    sections = _sections(text)
+    mlp_row = next(r for r in _section(sections, "Zero-shot") if r[0] == "MLP")
+    assert mlp_row[1:] == ["pending", "pending"]
+    assert [r[3:6] for r in _section(sections, "Table I") if r[1] == "MLP" and r[2] == "0"] == [["pending"] * 3] * 2
+    assert any(r[1] == "pending" for r in _section(sections, "Wall time"))
+
+
+def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
+    from rgr_cli.config import PRESETS, parse_scenarios, parse_stage_steps, train_defaults
+    from rgr_cli.sweep.config import load_points, parse_sweep, point_args, save_points
+    from rgr_cli.sweep.study import ABLATIONS, study_points
+    from rgr_cli.trainer import stage_budgets
+
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
+    points = study_points(args, train_argv, tmp_path / "paper")
+    curricula = [p for p in points if not p.variant]
+    ablations = [p for p in points if p.variant]
+    assert len(points) == 42 and len(curricula) == 18 and len(ablations) == 24
+    tasks = ("predator-prey", "defender-attacker")
+    assert sorted((p.key.split("__")[0], p.method, p.seed) for p in curricula) == sorted(
+        (t, m, s) for t in tasks for m in ("cpf-rgr", "transfer", "mlp") for s in (0, 1, 2))
+    for p in curricula:
+        task = p.key.split("__")[0]
+        preset = PRESETS[f"cpu-{task}"]
+        assert p.command[-2:] == ("--preset", f"cpu-{task}")
+        trial = point_args(p)
+        # The stages and budgets are the preset's as it is now, not a copy.
+        assert p.scenario == "-".join(map(str, parse_scenarios(preset["curriculum"])))
+        assert stage_budgets(trial) == parse_stage_steps(preset["stage_steps"])
+        evaluations = {e.name: e for e in p.evaluations}
+        assert evaluations["zero_shot"].stage == 1 and evaluations["final"].stage == 3
+        sizes = ("5v2,10v4,15v5,20v6" if task == "predator-prey" else "2v3,3v5,5v8,7v10")
+        assert evaluations["zero_shot"].scenarios == sizes and evaluations["zero_shot"].max_episodes is None
+        assert evaluations["unseen"].max_episodes == evaluations["generalize"].max_episodes == 500
+        stages = set(p.scenario.split("-"))
+        assert not stages & set(evaluations["unseen"].scenarios.split(","))
+        if task == "defender-attacker":
+            assert {"2v4", "5v9"} <= set(evaluations["generalize"].scenarios.split(","))
+    for p in ablations:
+        task = p.key.split("__")[0]
+        trial = point_args(p)
+        first = parse_scenarios(PRESETS[f"cpu-{task}"]["curriculum"])[0]
+        assert (trial.agents, trial.opponents, trial.curriculum) == (first.n_agents, first.n_opponents, "")
+        # train.py's default budget, which is the preset's stage 1 (the default run).
+        assert trial.total_timesteps == train_defaults(task).total_timesteps == stage_budgets(point_args(
+            next(c for c in curricula if c.key.startswith(task))))[0]
+        assert dict(ABLATIONS)[p.variant] == p.command[:len(dict(ABLATIONS)[p.variant])]
+        assert [e.name for e in p.evaluations] == ["zero_shot"]
+    assert {(p.key.split("__")[0], p.variant, p.seed) for p in ablations} == {
+        (t, v, s) for t in tasks for v, _ in ABLATIONS for s in (0, 1, 2)}
+
+    # The trials as built are what a resumed study runs, whatever the presets say by then.
+    save_points(tmp_path / "paper", points)
+    assert load_points(tmp_path / "paper") == points
+
+    # --study-steps scales every stage and every ablation down alike.
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "quick",
+                                    "--study-steps", "3200"])
+    for p in study_points(args, train_argv, tmp_path / "quick"):
+        assert set(stage_budgets(point_args(p))) == {3200}
+
+
+def test_study_report_renders_before_any_trial_has_finished(tmp_path):
+    from rgr_cli.sweep.config import parse_sweep
+    from rgr_cli.sweep.study import study_points
+    from rgr_cli.sweep.study_report import write_study
+
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
+    points = study_points(args, train_argv, tmp_path / "paper")
+    out = write_study(points, {}, tmp_path / "RESULTS.md", "python sweep.py --study paper", "paper", [0, 1, 2],
+                      0.0, "this machine")
+    text = out.read_text()
+    assert "0 of 42 trials finished" in text and "No trial has finished yet." in text
+    sections = _sections(text)
+    table_one = _section(sections, "Table I: predator-prey")
+    assert [r[0] for r in table_one if r[0]] == ["5v2 (trained)", "10v4 (trained)", "15v5 (between)",
+                                                 "20v6 (trained)"]
+    paper = [r[6] for r in table_one if r[1] == "CPF-RGR" and r[2] == "**mean**"]
+    assert paper == ["96.2 / 30.5", "89.0 (OCR unclear) / 27.7", "99.6 / 25.1", "99.9 / 22.4"]
+    assert all(r[4] == "pending" for r in table_one)
+    table_three = _section(sections, "Table III: defender-attacker")
+    assert ["", "5v9", "pending", "pending", "pending", "pending", "95.8 / 93.3"] in table_three
+    assert len(_section(sections, "Wall time")) == 42
 
 
 def test_study_report_names_the_learning_rate_schedule():

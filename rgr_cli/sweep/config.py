@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -15,15 +16,19 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
-from ..config import DEFAULT_SIZES, METHOD_NAMES, TASK_NAMES, Method, Scenario, Task, parse_scenarios
+from ..config import DEFAULT_SIZES, METHOD_NAMES, TASK_NAMES, Method, Scenario, Task, TrainArgs, parse_scenarios
 from ..errors import CLIError
 
 SWEEP_FILE = "sweep.json"
+POINTS_FILE = "points.json"
 TUNE_DIR = "tune"
 # train.py options a trial's grid point sets; the same option among the fixed overrides would contradict it.
 GRID_OPTIONS = ("--method", "--seed", "--run-dir", "--agents", "--opponents", "--task", "--curriculum", "--resume")
+# train.py options a study sets itself: its curricula (the presets) and their budgets.
+STUDY_FIXED = ("--total-timesteps", "--updates-per-stage", "--stage-steps", "--preset", "--init-from", "--start-stage",
+               "--stage-until-success")
 # Ranges of --search (RL Zoo's PPO ranges narrowed to what trains in minutes here).
 SEARCH_SPACE = {
     "learning_rate": ("loguniform", 1e-4, 3e-3),
@@ -79,12 +84,28 @@ class SweepArgs:
     report_every: float = 30.0
     """Seconds between two tables of the live view (one line per trial)."""
     study: Literal["none", "paper", "smoke"] = "none"
-    """A fixed study instead of a grid: paper = the reproduction of the paper's Tables I and III with the ablations
-    (both tasks, CPF-RGR, TRANSFER and MLP, --seeds; docs/RESULTS.md); smoke = its smallest form (one scenario)."""
-    study_steps: int = 240_000
-    """Env steps of every curriculum stage of a study's trials (a curriculum of two stages trains twice this)."""
+    """A fixed study instead of a grid: paper = the reproduction of the paper's Tables I and III, the zero-shot and
+    across-size tests and the ablations (both tasks, CPF-RGR, TRANSFER and MLP through the cpu-* curriculum presets,
+    --seeds; docs/RESULTS.md); smoke = its smallest form (a tiny three-stage curriculum, for the tests)."""
+    study_steps: int | None = None
+    """Env steps of every curriculum stage and of every ablation of a study (default: the presets' per-stage budgets
+    and train.py's default budget, where runs converge; a smaller number gives a quick, unconverged look)."""
     results: str | None = None
     """Where a study writes its RESULTS.md (default: ROOT/NAME/RESULTS.md)."""
+    report_only: bool = False
+    """With --resume: write the aggregate (and a study's RESULTS.md) from the run folders as they are now, without
+    starting Ray or any trial; unfinished trials show as pending."""
+
+
+class Evaluation(NamedTuple):
+    """A test a study trial runs after training: the model of curriculum stage ``stage`` (1-based) on the
+    comma-separated ``scenarios``, ``min(--eval-episodes, max_episodes)`` episodes each (None: --eval-episodes),
+    written to ``RUN/eval/{name}.{md,csv,json}``."""
+
+    name: str
+    stage: int
+    scenarios: str
+    max_episodes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -104,10 +125,8 @@ class Point:
     thread and device settings)."""
     variant: str = ""
     """A study's ablation of the method (e.g. ``no intrinsic reward``); empty for the method itself."""
-    evaluations: tuple[tuple[str, int, str], ...] = ()
-    """Evaluations the trial runs after training, besides train.py's own: ``(name, stage, scenarios)`` plays the
-    model of curriculum stage ``stage`` (1-based) on the comma-separated ``scenarios`` and writes
-    ``RUN/eval/{name}.{md,csv,json}``."""
+    evaluations: tuple[Evaluation, ...] = ()
+    """Evaluations the trial runs after training, besides train.py's own (:class:`Evaluation`)."""
 
     @property
     def label(self) -> str:
@@ -159,13 +178,14 @@ def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
     _require(args.grace_steps is None or args.grace_steps >= 1, f"--grace-steps must be >= 1, got {args.grace_steps}")
     _require(args.report_every > 0, f"--report-every must be > 0, got {args.report_every}")
     _require(not args.resume or args.name is not None, "--resume needs the --name of the sweep to continue")
-    _require(args.study_steps >= 1, f"--study-steps must be >= 1, got {args.study_steps}")
+    _require(args.study_steps is None or args.study_steps >= 1, f"--study-steps must be >= 1, got {args.study_steps}")
+    _require(not args.report_only or args.resume, "--report-only writes the tables of an existing sweep: add --resume")
     if args.study != "none":
         _require(not args.search, "--study runs a fixed grid; it cannot be combined with --search")
         _require(not scenarios and not args.curriculum, "--study fixes its scenarios; drop --scenarios/--curriculum")
         for option in train_argv:
-            _require(_flag_of(option) not in ("--total-timesteps", "--updates-per-stage"),
-                     f"{_flag_of(option)}: a study's budget is --study-steps per curriculum stage")
+            _require(_flag_of(option) not in STUDY_FIXED,
+                     f"{_flag_of(option)}: a study fixes its curricula and budgets (--study-steps overrides them)")
     if args.search:
         _require(len(args.methods) == 1 and len(args.seeds) == 1 and len(scenarios) <= 1,
                  "--search tunes one method on one scenario and seed; give one of each")
@@ -199,9 +219,18 @@ def _trial_defaults(args: SweepArgs, train_argv: list[str]) -> list[str]:
     return extra
 
 
+@functools.cache
+def point_args(point: Point) -> TrainArgs:
+    """The train.py arguments of a trial, parsed from its command line (stages, budgets, evaluation settings);
+    parsed once per trial (the report asks for them many times)."""
+    from ..parsing import parse_train
+
+    return parse_train([*point.argv, "--run-dir", point.run_dir]).args
+
+
 def make_point(args: SweepArgs, train_argv: Sequence[str], root: Path, task: str, method: str, seed: int, label: str,
                size: Sequence[str], variant: str = "", variant_argv: Sequence[str] = (),
-               evaluations: tuple[tuple[str, int, str], ...] = ()) -> Point:
+               evaluations: tuple[Evaluation, ...] = ()) -> Point:
     """One trial, validated with train.py's parser (a bad one: :class:`CLIError` naming the trial)."""
     from ..parsing import parse_train
 
@@ -260,6 +289,28 @@ def load_sweep(root: Path) -> tuple[SweepArgs, list[str]]:
         raise CLIError(f"{root} is not a sweep folder (no {SWEEP_FILE}); check --name and --root") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise CLIError(f"{path} is unreadable: {exc}") from None
+
+
+def save_points(root: Path, points: Sequence[Point]) -> None:
+    """The trials of a study as it was built (``points.json``): a resumed study keeps them, so a preset changed
+    between two sittings cannot change the trials half-way."""
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f".{POINTS_FILE}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps([p.as_dict() for p in points], indent=2))
+    os.replace(tmp, root / POINTS_FILE)
+
+
+def load_points(root: Path) -> list[Point] | None:
+    """The trials :func:`save_points` wrote, or ``None`` when the sweep has none saved."""
+    path = root / POINTS_FILE
+    if not path.is_file():
+        return None
+    points = []
+    for raw in json.loads(path.read_text()):
+        raw.update(argv=tuple(raw["argv"]), command=tuple(raw["command"]),
+                   evaluations=tuple(Evaluation(*e) for e in raw.get("evaluations", ())))
+        points.append(Point(**raw))
+    return points
 
 
 # Options that define what a sweep runs; --resume keeps the saved ones.

@@ -14,7 +14,19 @@ from typing import Any
 
 from ..config import Scenario
 from ..errors import CLIError
-from .config import SEARCH_SPACE, TUNE_DIR, Point, SweepArgs, grid, save_sweep, search_flags, sweep_dir, sweep_name
+from .config import (
+    SEARCH_SPACE,
+    TUNE_DIR,
+    Point,
+    SweepArgs,
+    grid,
+    load_points,
+    save_points,
+    save_sweep,
+    search_flags,
+    sweep_dir,
+    sweep_name,
+)
 from .trial import run_trial
 
 WALL_FILE = "wall_s.txt"
@@ -125,10 +137,10 @@ def _live_view_class():
 
 
 def _budget(point: Point) -> int:
-    from ..parsing import parse_train
     from ..trainer import stage_budgets
+    from .config import point_args
 
-    return sum(stage_budgets(parse_train([*point.argv, "--run-dir", point.run_dir]).args))
+    return sum(stage_budgets(point_args(point)))
 
 
 def _search_space():
@@ -198,21 +210,40 @@ def best_command(results) -> tuple[str, dict[str, Any]] | None:
     return line, metrics
 
 
+def sweep_points(args: SweepArgs, train_argv: list[str], root: Path) -> list[Point]:
+    """The trials of the sweep; a resumed study's are the ones it saved when it started."""
+    if args.study == "none":
+        return grid(args, train_argv, root)
+    from .study import study_points
+
+    saved = load_points(root) if args.resume else None
+    return saved if saved is not None else study_points(args, train_argv, root)
+
+
+def write_tables(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:
+    """The aggregate and, for a study, RESULTS.md, from the run folders as they are."""
+    from .report import write_aggregate
+
+    write_aggregate(args, train_argv, points, root, wall)
+    if args.study != "none":
+        write_study_results(args, train_argv, points, root, wall)
+
+
 def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     """Run (or resume) the sweep; write its aggregate; return the exit status (1 when a trial failed)."""
-    require_ray()
     root = sweep_dir(args)
-    if args.study != "none":
-        from .study import study_points
-
-        points = study_points(args, train_argv, root)
-    else:
-        points = grid(args, train_argv, root)
+    points = sweep_points(args, train_argv, root)
+    if args.report_only:
+        write_tables(args, train_argv, points, root, add_wall_time(root, 0.0))
+        return 0
+    require_ray()
     if not args.resume and (root / TUNE_DIR).exists():
         raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
     connect(args)
     if not args.resume:
         save_sweep(root, args, train_argv)
+        if args.study != "none":
+            save_points(root, points)
     import ray
 
     start = time.monotonic()
@@ -236,11 +267,7 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
         else:
             print("no search trial finished its budget", flush=True)
         return 1 if failed else 0
-    from .report import write_aggregate
-
-    write_aggregate(args, train_argv, points, root, wall)
-    if args.study != "none":
-        write_study_results(args, train_argv, points, root, wall)
+    write_tables(args, train_argv, points, root, wall)
     return 1 if failed else 0
 
 
@@ -252,33 +279,45 @@ def add_wall_time(root: Path, seconds: float) -> float:
     return total
 
 
-def write_study_results(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:
-    """The reference teams on every scenario of the study (once, cached in ``references.json``), then RESULTS.md."""
+def study_command(args: SweepArgs, train_argv: list[str], root: Path) -> str:
+    """The command line that runs (and, run again, resumes) the study."""
+    return " ".join(["python sweep.py", "--study", args.study, "--name", root.name, "--seeds", *map(str, args.seeds),
+                     *(["--study-steps", str(args.study_steps)] if args.study_steps is not None else []),
+                     *(["--results", args.results] if args.results else []),
+                     *(["--", *train_argv] if train_argv else [])])
+
+
+def reference_summaries(points: list[Point], root: Path) -> list[dict[str, Any]]:
+    """The greedy and random teams on every (scenario, episode count) a trial was tested on, played once and cached
+    in ``references.json``: the same seeded test episodes as the trials'."""
     from ..evaluation import REFERENCES, evaluate
-    from ..machine import describe
-    from ..parsing import parse_train
     from ..training import TEST_SEED
-    from .study import ABLATIONS
-    from .study_report import study_rows, write_study
+    from .config import point_args
+    from .study_report import study_rows
 
     cache = root / "references.json"
     stored = json.loads(cache.read_text()) if cache.is_file() else []
-    have = {(r["task"], r["scenario"]) for r in stored}
-    trial_args = parse_train([*points[0].argv, "--run-dir", points[0].run_dir]).args
-    wanted = sorted({(task, scenario) for (task, _, scenario) in study_rows(points)} - have)
-    for task, scenario in wanted:
-        summaries = evaluate(task, [Scenario.parse(scenario)], [], REFERENCES, trial_args.eval_episodes,
-                             trial_args.eval_envs, TEST_SEED, trial_args.max_cycles)
+    have = {(r["task"], r["scenario"], r["episodes"]) for r in stored}
+    trial_args = point_args(points[0])
+    wanted = sorted({(task, scenario, r["episodes"]) for (task, _, _, scenario), v in study_rows(points).items()
+                     for r in v} - have)
+    for task, scenario, episodes in wanted:
+        summaries = evaluate(task, [Scenario.parse(scenario)], [], REFERENCES, episodes, trial_args.eval_envs,
+                             TEST_SEED, trial_args.max_cycles)
         stored += [s.as_dict() for s in summaries]
-    cache.write_text(json.dumps(stored, indent=2))
+        cache.write_text(json.dumps(stored, indent=2))
+    return stored
+
+
+def write_study_results(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:
+    """The reference teams on every scenario of the study (once), then RESULTS.md from whatever has finished."""
+    from ..machine import describe
+    from .study_report import write_study
+
     references: dict[tuple[str, str], list[dict]] = {}
-    for r in stored:
+    for r in reference_summaries(points, root):
         references.setdefault((r["task"], r["scenario"]), []).append(r)
     out = Path(args.results) if args.results else root / "RESULTS.md"
-    command = " ".join(["python sweep.py", "--study", args.study, "--name", root.name,
-                        "--seeds", *map(str, args.seeds), "--study-steps", str(args.study_steps),
-                        *(["--results", args.results] if args.results else []),
-                        *(["--", *train_argv] if train_argv else [])])
-    path = write_study(points, references, out, command, args.study_steps, args.seeds, wall, describe(),
-                       [name for name, _ in ABLATIONS])
+    path = write_study(points, references, out, study_command(args, train_argv, root), args.study, args.seeds, wall,
+                       describe())
     print(f"study written: {path}", flush=True)

@@ -1,27 +1,33 @@
-"""The reproduction study (``sweep.py --study paper``): the trials behind the paper's Tables I and III and the
-ablations it never ran, and the evaluations each trial runs after training.
+"""The reproduction study (``sweep.py --study paper``): the trials behind the paper's Tables I and III, the zero-shot
+and across-size checks of issue 20, the ablations the paper never ran, and the evaluations each trial runs after
+training.
 
-Per task, every method (CPF-RGR, TRANSFER, MLP) and seed trains the task's two-stage curriculum (predator-prey
-5v2 -> 7v3, defender-attacker 2v3 -> 3v5: the larger scenario starts from the smaller one's weights, as in the
-paper); the stage-1 model is tested on its own scenario and on the generalisation sweep around it (Table III), the
-final model on the larger scenario (train.py's own evaluation). The ablations of CPF-RGR train on the first
-scenario alone with the budget of one stage, so they compare with the stage-1 models of the full methods at the
-same budget. ``smoke`` is the same study on one small scenario, for the test suite.
+Per task, every method (CPF-RGR, TRANSFER, MLP) and seed trains the task's CPU curriculum preset
+(``train.py --preset cpu-predator-prey`` / ``cpu-defender-attacker``: the default run, then short stages on bigger
+teams, every stage from the one before). Its stages and budgets are read from :data:`rgr_cli.config.PRESETS` when the
+study is built, never copied here. After training, each trial tests
+
+- its stage-1 model (= the default run) on every Table I size of the task: the zero-shot table;
+- its final model on every Table I size (Table I; the last stage is train.py's own evaluation) and on sizes between
+  and beyond that no stage trains on: one policy for every size;
+- its final model on fewer and more opponents and agents around every stage and every training scenario of the
+  paper's Table III (:func:`rgr_cli.evaluation.generalization_scenarios`): Table III / Fig. 4.
+
+The ablations of CPF-RGR train on the first stage's scenario alone with train.py's default budget (= stage 1 of the
+preset), so they compare with the stage-1 models of the full methods, and they take the zero-shot test too.
+``smoke`` is the same study on a tiny three-stage curriculum, for the test suite.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import Scenario, parse_scenarios
+from ..config import Scenario, stages_of
 from ..evaluation import generalization_scenarios
-from .config import Point, SweepArgs, make_point
+from .config import Evaluation, Point, SweepArgs, make_point
 
-STUDY_CURRICULA = {
-    "paper": {"predator-prey": "5v2,7v3", "defender-attacker": "2v3,3v5"},
-    "smoke": {"predator-prey": "3v1"},
-}
 STUDY_METHODS = ("cpf-rgr", "transfer", "mlp")
 # CPF-RGR with one piece changed; "no opponent graph" is TRANSFER itself.
 ABLATIONS = (
@@ -30,32 +36,139 @@ ABLATIONS = (
     ("no prediction loss", ("--pred-coef", "0", "--beta", "0")),
     ("no LSTM", ("--opponent-summary", "mean")),
 )
+# Scenarios off the paper's Table I sizes are tested on at most this many episodes (the training scenarios and the
+# Table I sizes get the run's --eval-episodes, 1000 by default): it halves the cost of the widest evaluations.
+OFF_TABLE_EPISODES = 500
+# The paper's Table III cases: a policy trained on the first scenario, tested on the second (shared/SPEC.md).
+PAPER_GENERALIZATION_CASES = {"defender-attacker": (("2v3", "2v4"), ("5v8", "5v9"))}
 
 
-def generalization_of(scenario: Scenario) -> str:
-    """The Table III scenarios around a training scenario, without the scenario itself."""
-    return ",".join(str(s) for s in generalization_scenarios(scenario) if s != scenario)
+@dataclass(frozen=True)
+class StudyTask:
+    """One task of a study: how its curriculum trials choose their stages and budgets, and which sizes they test."""
+
+    task: str
+    table_one: tuple[str, ...]
+    """The paper's Table I sizes of the task."""
+    unseen: tuple[str, ...]
+    """Sizes between and beyond the stages that the final policy is tested on (any that a stage trains on is
+    dropped when the study is built, so a preset that changes cannot make them trained ones)."""
+    preset: str = "none"
+    """train.py's ``--preset`` of the curriculum trials (its stages and budgets come with it)."""
+    curriculum: str = ""
+    """Without a preset: the stages of the curriculum trials (``--curriculum``)."""
+    stage_steps: str = ""
+    """Without a preset: their budgets (``--stage-steps``)."""
+    ablation_steps: int | None = None
+    """Env steps of an ablation (None: train.py's default budget, which is the preset's stage 1)."""
+    ablations: tuple[str, ...] | None = None
+    """Names of the :data:`ABLATIONS` this study trains (None: all of them)."""
+    zero_shot_targets: tuple[tuple[str, float], ...] = ()
+    """``(size, SR %)`` the stage-1 CPF-RGR model must reach unchanged on every seed (the report counts them)."""
+    final_targets: tuple[tuple[str, float], ...] = ()
+    """``(size, SR %)`` the final CPF-RGR model must reach on every seed."""
+
+    def ablation_variants(self) -> list[tuple[str, tuple[str, ...]]]:
+        return [(name, argv) for name, argv in ABLATIONS if self.ablations is None or name in self.ablations]
+
+    def curriculum_argv(self, study_steps: int | None) -> list[str]:
+        """train.py options of the curriculum trials; ``study_steps`` overrides every stage's budget."""
+        argv = ["--preset", self.preset] if self.preset != "none" else ["--curriculum", self.curriculum]
+        stage_steps = self.stage_steps
+        if study_steps is not None:
+            stage_steps = ",".join([str(study_steps)] * len(self.stages(argv)))
+        return [*argv, *(["--stage-steps", stage_steps] if stage_steps else [])]
+
+    def stages(self, argv: Sequence[str]) -> list[Scenario]:
+        from ..parsing import parse_train
+
+        return stages_of(parse_train([*argv, "--task", self.task]).args)
+
+    def ablation_argv(self, first: Scenario, study_steps: int | None) -> list[str]:
+        steps = study_steps if study_steps is not None else self.ablation_steps
+        return ["--agents", str(first.n_agents), "--opponents", str(first.n_opponents),
+                *(["--total-timesteps", str(steps)] if steps is not None else [])]
+
+
+STUDIES: dict[str, tuple[StudyTask, ...]] = {
+    # The targets are issue 20's ("What it must show").
+    "paper": (
+        StudyTask("predator-prey", table_one=("5v2", "10v4", "15v5", "20v6"), unseen=("6v2", "7v3", "25v8"),
+                  preset="cpu-predator-prey", zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
+                  final_targets=(("5v2", 96.0), ("10v4", 97.0), ("15v5", 99.0), ("20v6", 99.0))),
+        StudyTask("defender-attacker", table_one=("2v3", "3v5", "5v8", "7v10"), unseen=("4v6", "6v9", "10v15"),
+                  preset="cpu-defender-attacker",
+                  final_targets=(("2v3", 95.0), ("3v5", 97.0), ("5v8", 97.0), ("7v10", 97.0))),
+    ),
+    # Three stages with unequal --stage-steps (as the CPU presets), every evaluation of the paper study, a few
+    # updates; one ablation stands for all (their command lines are checked without training them).
+    "smoke": (
+        StudyTask("predator-prey", table_one=("3v1", "4v2"), unseen=("5v2",), curriculum="3v1,3v2,4v2",
+                  stage_steps="512,256,256", ablation_steps=512, ablations=("no LSTM",)),
+    ),
+}
+
+
+def _join(scenarios: Sequence[Scenario | str]) -> str:
+    return ",".join(str(s) for s in scenarios)
+
+
+def table_three_cases(task: str, stages: Sequence[Scenario]) -> dict[str, list[str]]:
+    """``{anchor: test scenarios}``: around every stage and every trained scenario of the paper's Table III cases,
+    the sweep of :func:`generalization_scenarios` (the paper's test scenarios among them)."""
+    anchors = [*map(str, stages), *(trained for trained, _ in PAPER_GENERALIZATION_CASES.get(task, ()))]
+    cases = {}
+    for anchor in dict.fromkeys(anchors):
+        tests = [str(s) for s in generalization_scenarios(Scenario.parse(anchor))]
+        extra = [test for trained, test in PAPER_GENERALIZATION_CASES.get(task, ()) if trained == anchor]
+        cases[anchor] = list(dict.fromkeys([*tests, *extra]))
+    return cases
+
+
+def final_sizes(spec: StudyTask, stages: Sequence[Scenario]) -> list[str]:
+    """The sizes the final policy is tested on: Table I's, every stage's, then the between / beyond ones no stage
+    trains on."""
+    trained = [str(s) for s in stages]
+    return list(dict.fromkeys([*spec.table_one, *trained, *(s for s in spec.unseen if s not in trained)]))
+
+
+def curriculum_evaluations(spec: StudyTask, stages: Sequence[Scenario]) -> tuple[Evaluation, ...]:
+    """What a curriculum trial tests after training (the last stage's own scenario is train.py's evaluation)."""
+    last, covered = len(stages), {str(stages[-1])}
+    # The training scenarios and the Table I sizes get the run's full --eval-episodes.
+    full = [s for s in dict.fromkeys([*spec.table_one, *map(str, stages)]) if s not in covered]
+    unseen = [s for s in final_sizes(spec, stages) if s not in full and s not in covered]
+    covered |= {*full, *unseen}
+    around = [t for tests in table_three_cases(spec.task, stages).values() for t in tests if t not in covered]
+    evaluations = [Evaluation("zero_shot", 1, _join(spec.table_one)),
+                   Evaluation("final", last, _join(full)),
+                   Evaluation("unseen", last, _join(unseen), OFF_TABLE_EPISODES),
+                   Evaluation("generalize", last, _join(dict.fromkeys(around)), OFF_TABLE_EPISODES)]
+    return tuple(e for e in evaluations if e.scenarios)
+
+
+def ablation_evaluations(spec: StudyTask, first: Scenario) -> tuple[Evaluation, ...]:
+    """An ablation's zero-shot test: its model on the Table I sizes but its own (train.py's evaluation)."""
+    sizes = [s for s in spec.table_one if s != str(first)]
+    return (Evaluation("zero_shot", 1, _join(sizes)),) if sizes else ()
 
 
 def study_points(args: SweepArgs, train_argv: Sequence[str], root: Path) -> list[Point]:
-    """Every trial of the study ``args.study``, validated by train.py's parser."""
+    """Every trial of the study ``args.study``, validated by train.py's parser, with its evaluations."""
     points = []
-    for task, curriculum in STUDY_CURRICULA[args.study].items():
-        stages = parse_scenarios(curriculum)
-        first = stages[0]
-        evaluations: tuple[tuple[str, int, str], ...] = (("generalize", 1, generalization_of(first)),)
-        if len(stages) > 1:
-            evaluations = (("stage1", 1, str(first)), *evaluations)
-        label = "-".join(str(s) for s in stages)
-        size = ["--curriculum", curriculum, "--total-timesteps", str(args.study_steps * len(stages))]
+    for spec in STUDIES[args.study]:
+        size = spec.curriculum_argv(args.study_steps)
+        stages = spec.stages(size)
+        label = "-".join(map(str, stages))
+        evaluations = curriculum_evaluations(spec, stages)
         for method in STUDY_METHODS:
             for seed in args.seeds:
-                points.append(make_point(args, train_argv, root, task, method, seed, label, size,
+                points.append(make_point(args, train_argv, root, spec.task, method, seed, label, size,
                                          evaluations=evaluations))
-        single = ["--agents", str(first.n_agents), "--opponents", str(first.n_opponents), "--total-timesteps",
-                  str(args.study_steps)]
-        for variant, variant_argv in ABLATIONS:
+        single = spec.ablation_argv(stages[0], args.study_steps)
+        for variant, variant_argv in spec.ablation_variants():
             for seed in args.seeds:
-                points.append(make_point(args, train_argv, root, task, "cpf-rgr", seed, str(first), single,
-                                         variant=variant, variant_argv=variant_argv))
+                points.append(make_point(args, train_argv, root, spec.task, "cpf-rgr", seed, str(stages[0]), single,
+                                         variant=variant, variant_argv=variant_argv,
+                                         evaluations=ablation_evaluations(spec, stages[0])))
     return points

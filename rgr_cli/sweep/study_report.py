@@ -1,5 +1,10 @@
 """``RESULTS.md`` of the reproduction study, generated from its trials' run folders (never edited by hand): Table I
-beside the paper's numbers, Table III, the ablations, learning curves and a reading computed from the numbers."""
+beside the paper's numbers, the zero-shot table, the final policies across sizes, Table III, the ablations, wall
+times, learning curves and a reading computed from the numbers.
+
+It renders from whatever trials have finished: a cell of a trial that has not written its evaluation says
+``pending``, a mean over fewer seeds than the study has says so, and the reading covers what is there.
+"""
 
 from __future__ import annotations
 
@@ -10,39 +15,104 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, parse_scenarios
-from ..evaluation import generalization_scenarios
-from ..tables import _markdown
-from .config import Point
+from .. import runs
+from ..checkpoints import CheckpointError, CheckpointManager, read_trainer_state
+from ..config import METHOD_LABELS, TASK_REWARDS, Scenario
+from ..tables import _markdown, _scenario_key
+from ..trainer import stage_budgets
+from .config import Evaluation, Point, point_args
 from .report import fmt_pm, fmt_sr, mean_row, reference_row, seed_row
-from .study import STUDY_METHODS
+from .study import ABLATIONS, STUDIES, STUDY_METHODS, StudyTask, final_sizes, table_three_cases
+from .trial import TIMING_FILE
 
 # The paper's numbers where its (OCR) text has them: (SR %, EL or None); shared/SPEC.md.
 PAPER_TABLE1 = {
     ("predator-prey", "5v2"): {"cpf-rgr": (96.2, 30.5), "transfer": (76.2, 39.8)},
+    ("predator-prey", "10v4"): {"cpf-rgr": (89.0, 27.7), "transfer": (40.3, 46.8)},
+    ("predator-prey", "15v5"): {"cpf-rgr": (99.6, 25.1), "transfer": (49.5, 45.2)},
+    ("predator-prey", "20v6"): {"cpf-rgr": (99.9, 22.4), "transfer": (60.3, 43.9)},
     ("defender-attacker", "3v5"): {"cpf-rgr": (96.8, None)},
+    ("defender-attacker", "5v8"): {"cpf-rgr": (98.6, None), "transfer": (95.6, None)},
+    ("defender-attacker", "7v10"): {"cpf-rgr": (99.2, None), "transfer": (98.1, None)},
 }
-PAPER_GENERALIZATION = {("defender-attacker", "2v3", "2v4"): {"cpf-rgr": 83.2, "transfer": 82.6}}
+PAPER_NOTES = {("predator-prey", "10v4", "cpf-rgr"): " (OCR unclear)"}
+PAPER_GENERALIZATION = {("defender-attacker", "2v3", "2v4"): {"cpf-rgr": 83.2, "transfer": 82.6},
+                        ("defender-attacker", "5v8", "5v9"): {"cpf-rgr": 95.8, "transfer": 93.3}}
+# Issue 20's bounds: SR % of the final CPF-RGR policy on sizes no stage trains on, minutes per curriculum trial.
+UNSEEN_TARGET = 95.0
+CURRICULUM_MINUTES = 90.0
 NOT_REPORTED = "not reported"
+PENDING = "pending"
 PAPER_STAGE_STEPS = 5000 * 128 * 128
+# Which model an evaluation file of a trial tested (train.py's own results.json: the final model).
+EVAL_MODELS = {"results": "final", "final": "final", "unseen": "final", "generalize": "final", "zero_shot": "stage1"}
+
+Rows = dict[tuple[str, str, str, str], list[dict[str, Any]]]
+References = dict[tuple[str, str], list[dict[str, Any]]]
+
+
+def task_of(point: Point) -> str:
+    return point.key.split("__")[0]
+
+
+def n_stages(point: Point) -> int:
+    return len(point.scenario.split("-"))
 
 
 def _eval_rows(point: Point, name: str) -> list[dict[str, Any]]:
-    path = Path(point.run_dir) / "eval" / f"{name}.json"
+    path = Path(point.run_dir) / runs.EVAL / f"{name}.json"
     if not path.is_file():
         return []
     return [r for r in json.loads(path.read_text()) if r["method"] not in ("greedy", "random")]
 
 
-def study_rows(points: Sequence[Point]) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
-    """``{(task, label, scenario): per-seed rows}`` over every evaluation of every trial."""
-    table: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+def study_rows(points: Sequence[Point]) -> Rows:
+    """``{(task, label, model, scenario): per-seed rows}`` over every evaluation of every trial; ``model`` is
+    ``stage1`` or ``final`` (a single-stage trial's one model is both)."""
+    table: Rows = {}
     for p in points:
-        task = p.key.split("__")[0]
-        for name in ("results", "stage1", "generalize"):
+        for name, model in EVAL_MODELS.items():
+            models = (model, "stage1") if model == "final" and n_stages(p) == 1 else (model,)
             for row in _eval_rows(p, name):
-                table.setdefault((task, p.label, row["scenario"]), []).append(seed_row(p, row))
+                for m in models:
+                    table.setdefault((task_of(p), p.label, m, row["scenario"]), []).append(seed_row(p, row))
     return table
+
+
+def expected_seeds(points: Sequence[Point], task: str, label: str) -> list[int]:
+    return sorted({p.seed for p in points if task_of(p) == task and p.label == label})
+
+
+def _seeds(rows: Rows, task: str, label: str, model: str, scenario: str) -> list[dict[str, Any]]:
+    return sorted(rows.get((task, label, model, scenario), []), key=lambda r: r["seed"])
+
+
+def references_of(references: References, task: str, scenario: str, episodes: int | None) -> list[dict[str, Any]]:
+    """The reference teams' rows on one scenario: those on ``episodes`` test episodes (the trials' count), else the
+    longest evaluation there is."""
+    found = references.get((task, scenario), [])
+    same = [r for r in found if r["episodes"] == episodes]
+    if same or not found:
+        return same
+    most = max(r["episodes"] for r in found)
+    return [r for r in found if r["episodes"] == most]
+
+
+def _episodes(rows: Rows, task: str, model: str, scenario: str) -> int | None:
+    return next((r["episodes"] for (t, _, m, s), v in rows.items() if (t, m, s) == (task, model, scenario)
+                 for r in v), None)
+
+
+def _mean_label(seeds: Sequence[dict[str, Any]], expected: int) -> str:
+    return f"**mean of {len(seeds)}**" if len(seeds) == expected else f"**mean of {len(seeds)} of {expected}**"
+
+
+def sr_cell(seeds: Sequence[dict[str, Any]], expected: Sequence[int]) -> str:
+    """Mean SR of the seeds with its t interval and every seed's SR (``pending`` for a seed without a result)."""
+    if not seeds:
+        return PENDING
+    by_seed = {r["seed"]: f"{r['sr']:.1f}" for r in seeds}
+    return f"{fmt_sr(mean_row(seeds))}; seeds {' / '.join(by_seed.get(s, PENDING) for s in expected)}"
 
 
 def _paper(task: str, scenario: str, method: str) -> str:
@@ -50,78 +120,186 @@ def _paper(task: str, scenario: str, method: str) -> str:
     if value is None:
         return NOT_REPORTED if method in ("cpf-rgr", "transfer") else "-"
     sr, el = value
-    return f"{sr:.1f} / {el:.1f}" if el is not None else f"{sr:.1f} / {NOT_REPORTED}"
+    note = PAPER_NOTES.get((task, scenario, method), "")
+    return f"{sr:.1f}{note} / {el:.1f}" if el is not None else f"{sr:.1f}{note} / {NOT_REPORTED}"
 
 
-def _scenarios_of(curriculum: str) -> list[str]:
-    return [str(s) for s in parse_scenarios(curriculum.replace("-", ","))]
+def size_kind(scenario: str, stages: Sequence[str]) -> str:
+    """``trained`` (a stage), ``between`` (within the stages' team sizes) or ``beyond`` (outside them)."""
+    if scenario in stages:
+        return "trained"
+    agents = [Scenario.parse(s).n_agents for s in stages]
+    return "between" if min(agents) <= Scenario.parse(scenario).n_agents <= max(agents) else "beyond"
 
 
-def table_one(task: str, scenarios: Sequence[str], rows, references) -> str:
+def table_one(task: str, scenarios: Sequence[str], stages: Sequence[str], points: Sequence[Point], rows: Rows,
+              references: References) -> str:
+    """Per Table I size: the final model of every method and seed, the mean of the seeds, the reference teams."""
     header = ["Scenario", "Method", "Seed", "MR", "SR % [95% CI]", "EL", "Paper SR / EL"]
     body = []
     for scenario in scenarios:
         first = True
         for method in STUDY_METHODS:
-            seeds = sorted(rows.get((task, METHOD_LABELS[method], scenario), []), key=lambda r: r["seed"])
-            for r in [*seeds, *([mean_row(seeds)] if seeds else [])]:
-                mean = r["seed"] == "mean"
-                body.append([scenario if first else "", r["label"], f"**mean of {r['n_seeds']}**" if mean
-                             else str(r["seed"]), fmt_pm(r["mr"], r["mr_ci"], 2), fmt_sr(r),
-                             fmt_pm(r["el"], r["el_ci"], 1), _paper(task, scenario, method) if mean else ""])
+            label = METHOD_LABELS[method]
+            expected = expected_seeds(points, task, label)
+            seeds = _seeds(rows, task, label, "final", scenario)
+            have = {r["seed"]: r for r in seeds}
+            for seed in expected:
+                r = have.get(seed)
+                cells = [fmt_pm(r["mr"], r["mr_ci"], 2), fmt_sr(r), fmt_pm(r["el"], r["el_ci"], 1)] if r else \
+                    [PENDING] * 3
+                body.append([f"{scenario} ({size_kind(scenario, stages)})" if first else "", label, str(seed),
+                             *cells, ""])
                 first = False
-        for ref in references.get((task, scenario), []):
+            if seeds:
+                m = mean_row(seeds)
+                body.append(["", label, _mean_label(seeds, len(expected)), fmt_pm(m["mr"], m["mr_ci"], 2), fmt_sr(m),
+                             fmt_pm(m["el"], m["el_ci"], 1), _paper(task, scenario, method)])
+            else:
+                body.append(["", label, "**mean**", PENDING, PENDING, PENDING, _paper(task, scenario, method)])
+        refs = references_of(references, task, scenario, _episodes(rows, task, "final", scenario))
+        for ref in (reference_row(r) for r in refs):
             body.append(["", ref["label"], "-", fmt_pm(ref["mr"], ref["mr_ci"], 2), fmt_sr(ref),
                          fmt_pm(ref["el"], ref["el_ci"], 1), "-"])
     return _markdown(header, body)
 
 
-def _mean_cell(rows: list[dict[str, Any]]) -> str:
-    if not rows:
-        return "-"
-    m = mean_row(rows)
+def _reference_cells(references: References, task: str, scenarios: Sequence[str], rows: Rows,
+                     model: str) -> list[list[str]]:
+    lines = []
+    for method in ("greedy", "random"):
+        cells = []
+        for scenario in scenarios:
+            refs = references_of(references, task, scenario, _episodes(rows, task, model, scenario))
+            ref = next((r for r in refs if r["method"] == method), None)
+            cells.append(fmt_sr(reference_row(ref)) if ref else PENDING)
+        lines.append([METHOD_LABELS[method], *cells])
+    return lines
+
+
+def sizes_table(task: str, labels: Sequence[str], model: str, scenarios: Sequence[str], stages: Sequence[str],
+                points: Sequence[Point], rows: Rows, references: References) -> str:
+    """One row per method (or ablation), one column per size: mean SR of the seeds [t interval]; each seed's SR."""
+    header = ["Method", *[f"{s} ({size_kind(s, stages)})" for s in scenarios]]
+    body = [[label, *[sr_cell(_seeds(rows, task, label, model, s), expected_seeds(points, task, label))
+                      for s in scenarios]] for label in labels]
+    return _markdown(header, [*body, *_reference_cells(references, task, scenarios, rows, model)])
+
+
+def _mean_cell(seeds: Sequence[dict[str, Any]]) -> str:
+    if not seeds:
+        return PENDING
+    m = mean_row(seeds)
     return f"{fmt_sr(m)}, EL {m['el']:.1f}"
 
 
-def _greedy(references, task: str, scenario: str) -> dict[str, Any] | None:
-    """The greedy team's row on one scenario, if it was evaluated."""
-    return next((r for r in references.get((task, scenario), []) if r["method"] == "greedy"), None)
-
-
-def table_three(task: str, trained: str, test_scenarios: Sequence[str], rows, references) -> str:
+def table_three(task: str, cases: dict[str, list[str]], stages: Sequence[str], rows: Rows,
+                references: References) -> str:
+    """Table III of the final models: every test scenario around every anchor, the methods' means side by side."""
     methods = [METHOD_LABELS[m] for m in STUDY_METHODS]
-    header = ["Test scenario", *[f"{m} SR % (mean of seeds [95% CI]), EL" for m in methods], "Greedy SR %",
-              "Paper SR % CPF-RGR / TRANSFER"]
+    header = ["Around", "Test scenario", *[f"{m} SR % (mean of seeds [95% CI]), EL" for m in methods],
+              "Greedy SR %", "Paper SR % CPF-RGR / TRANSFER"]
     body = []
-    for scenario in test_scenarios:
-        paper = PAPER_GENERALIZATION.get((task, trained, scenario))
-        greedy = _greedy(references, task, scenario)
-        body.append([f"{scenario}{' (trained)' if scenario == trained else ''}",
-                     *[_mean_cell(rows.get((task, m, scenario), [])) for m in methods],
-                     f"{greedy['sr']:.1f}" if greedy else "-",
-                     f"{paper['cpf-rgr']:.1f} / {paper['transfer']:.1f}" if paper else NOT_REPORTED])
+    for anchor, tests in cases.items():
+        first = True
+        for scenario in tests:
+            paper = PAPER_GENERALIZATION.get((task, anchor, scenario))
+            refs = references_of(references, task, scenario, _episodes(rows, task, "final", scenario))
+            greedy = next((r for r in refs if r["method"] == "greedy"), None)
+            body.append([f"{anchor} ({size_kind(anchor, stages)})" if first else "",
+                         f"{scenario}{' (trained)' if scenario in stages else ''}",
+                         *[_mean_cell(_seeds(rows, task, m, "final", scenario)) for m in methods],
+                         f"{greedy['sr']:.1f}" if greedy else PENDING,
+                         f"{paper['cpf-rgr']:.1f} / {paper['transfer']:.1f}" if paper else NOT_REPORTED])
+            first = False
     return _markdown(header, body)
 
 
-def ablation_table(task: str, scenario: str, variants: Sequence[str], rows) -> tuple[str, list[tuple[str, dict]]]:
+FULL = "full CPF-RGR (stage-1 model of the curriculum trials)"
+
+
+def study_variants(points: Sequence[Point], task: str) -> list[str]:
+    """The ablations a task's study trains, in :data:`ABLATIONS` order."""
+    trained = {p.variant for p in points if task_of(p) == task}
+    return [name for name, _ in ABLATIONS if name in trained]
+
+
+def ablation_table(task: str, scenario: str, points: Sequence[Point], rows: Rows) -> tuple[str, list[tuple[str, dict]]]:
+    """The ablations on the first stage's scenario beside the stage-1 models of CPF-RGR and TRANSFER."""
     header = ["Variant (CPF-RGR unless named)", "SR % per seed", "SR % mean of seeds [95% CI]", "EL mean",
               "SR - full CPF-RGR (points)"]
-    full = rows.get((task, METHOD_LABELS["cpf-rgr"], scenario), [])
+    full = _seeds(rows, task, METHOD_LABELS["cpf-rgr"], "stage1", scenario)
     full_mean = mean_row(full) if full else None
-    entries = [("full CPF-RGR (stage-1 model of Table I)", METHOD_LABELS["cpf-rgr"]),
+    entries = [(FULL, METHOD_LABELS["cpf-rgr"]),
                ("no opponent graph (= TRANSFER, stage-1 model)", METHOD_LABELS["transfer"]),
-               *[(v, f"{METHOD_LABELS['cpf-rgr']}, {v}") for v in variants]]
+               *[(v, f"{METHOD_LABELS['cpf-rgr']}, {v}") for v in study_variants(points, task)]]
     body, means = [], []
     for name, label in entries:
-        seeds = sorted(rows.get((task, label, scenario), []), key=lambda r: r["seed"])
+        seeds = _seeds(rows, task, label, "stage1", scenario)
+        expected = expected_seeds(points, task, label)
         if not seeds:
-            body.append([name, "-", "-", "-", "-"])
+            body.append([name, PENDING, PENDING, PENDING, PENDING])
             continue
         m = mean_row(seeds)
         means.append((name, m))
         delta = "" if full_mean is None or label == METHOD_LABELS["cpf-rgr"] else f"{m['sr'] - full_mean['sr']:+.1f}"
-        body.append([name, ", ".join(f"{r['sr']:.1f}" for r in seeds), fmt_sr(m), f"{m['el']:.1f}", delta])
+        by_seed = {r["seed"]: f"{r['sr']:.1f}" for r in seeds}
+        body.append([name, ", ".join(by_seed.get(s, PENDING) for s in expected), fmt_sr(m), f"{m['el']:.1f}", delta])
     return _markdown(header, body), means
+
+
+def trial_timing(point: Point) -> dict[str, Any]:
+    """``{"status", "train_s", "eval_s", "steps", "budget", "machine"}`` of a trial from its run folder."""
+    run_dir = Path(point.run_dir)
+    budget = sum(stage_budgets(point_args(point)))
+    timing_path = run_dir / runs.EVAL / TIMING_FILE
+    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
+    eval_s = sum(timing.get("evaluations", {}).values())
+    names = ["results", *(Evaluation(*e).name for e in point.evaluations)]
+    done = all((run_dir / runs.EVAL / f"{name}.json").is_file() for name in names)
+    info = {"budget": budget, "eval_s": eval_s, "machine": timing.get("machine"), "train_s": None, "steps": 0}
+    try:
+        state = read_trainer_state(run_dir / runs.MODEL) if (run_dir / runs.MODEL).is_file() else None
+    except CheckpointError:
+        state = None
+    if state is not None:
+        return {**info, "status": "done" if done else "evaluating", "train_s": state.get("elapsed_s"),
+                "steps": state.get("steps", budget)}
+    checkpoints = CheckpointManager(run_dir / runs.CHECKPOINTS).list()
+    if checkpoints:
+        return {**info, "status": "training", "steps": checkpoints[-1].steps}
+    return {**info, "status": PENDING}
+
+
+def _minutes(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds / 60:.1f}"
+
+
+def wall_table(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> str:
+    header = ["Trial", "Status", "Env steps", "Training min", "Evaluation min", "Total min"]
+    body = []
+    for p in points:
+        t = timings[p.key]
+        total = None if t["train_s"] is None else t["train_s"] + t["eval_s"]
+        steps = f"{t['steps']:,} of {t['budget']:,}" if t["status"] != "done" else f"{t['budget']:,}"
+        body.append([f"{task_of(p)} {p.label} {p.scenario} seed {p.seed}", t["status"], steps,
+                     _minutes(t["train_s"]), _minutes(t["eval_s"] or None), _minutes(total)])
+    return _markdown(header, body)
+
+
+def wall_summary(points: Sequence[Point], timings: dict[str, dict[str, Any]], wall_s: float, machine: str) -> str:
+    """Totals of the wall-time table: core time of the finished trials, the sweep's own wall time, the machines."""
+    done = [p for p in points if timings[p.key]["status"] == "done"]
+    core_s = sum((timings[p.key]["train_s"] or 0) + timings[p.key]["eval_s"] for p in done)
+    machines = sorted({t["machine"] for t in timings.values() if t["machine"]}) or [machine]
+    curricula = [(timings[p.key]["train_s"] or 0) + timings[p.key]["eval_s"] for p in done if n_stages(p) > 1]
+    longest = f"; the longest curriculum trial took {max(curricula) / 60:.0f} min" if curricula else ""
+    threads = sorted({point_args(p).torch_threads for p in points})
+    return (f"{len(done)} of {len(points)} trials finished, {core_s / 3600:.1f} h of training and evaluation in all "
+            f"(each trial on {' or '.join(map(str, threads))} torch thread(s), i.e. one core){longest}. The sweep "
+            f"processes ran {wall_s / 3600:.1f} h of wall time over all sittings, two trials at a time on "
+            f"{'; '.join(machines)}. Training minutes are the trainer's own clock (resumed parts added up); "
+            "evaluation minutes cover the study's extra tests, not train.py's own one.")
 
 
 def _overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -138,52 +316,89 @@ def _compare(a: dict[str, Any], b: dict[str, Any]) -> str:
     return f"{a['label']} {a['sr']:.1f} % is {abs(gap):.1f} points {side} {b['label']} {b['sr']:.1f} % ({sure})"
 
 
+def _seed_pairs(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> list[tuple[float, float]]:
+    by_seed = {r["seed"]: r["sr"] for r in b}
+    return [(r["sr"], by_seed[r["seed"]]) for r in a if r["seed"] in by_seed]
+
+
 def _seed_wins(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> str:
     """``"k of n seeds"`` on which ``a``'s SR is above ``b``'s (seeds matched by number)."""
-    by_seed = {r["seed"]: r["sr"] for r in b}
-    pairs = [(r["sr"], by_seed[r["seed"]]) for r in a if r["seed"] in by_seed]
+    pairs = _seed_pairs(a, b)
     return f"{sum(x > y for x, y in pairs)} of {len(pairs)} seeds"
 
 
-def reading(tasks: dict[str, list[str]], rows, ablations: dict[str, list[tuple[str, dict]]]) -> list[str]:
-    """Bullets computed from the tables: orderings, margins, whether the intervals separate them."""
+def target_bullets(task: str, what: str, targets: dict[str, float], model: str, rows: Rows) -> list[str]:
+    """Issue 20's per-seed targets of CPF-RGR: how many finished seeds meet each, with their SRs."""
+    label = METHOD_LABELS["cpf-rgr"]
+    parts = []
+    for scenario, target in targets.items():
+        seeds = _seeds(rows, task, label, model, scenario)
+        if seeds:
+            met = sum(r["sr"] >= target for r in seeds)
+            values = ", ".join(f"{r['sr']:.1f}" for r in seeds)
+            parts.append(f"{scenario} >= {target:g}: {met} of {len(seeds)} seeds ({values})")
+    return [f"{task} {what}: {'; '.join(parts)}."] if parts else []
+
+
+def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Rows,
+            ablations: dict[str, list[tuple[str, dict]]], points: Sequence[Point],
+            timings: dict[str, dict[str, Any]]) -> list[str]:
+    """Bullets computed from the tables: the issue's targets, orderings, margins, whether the intervals separate
+    them, what the ablations change, and the wall time against its bound."""
     bullets = []
     cpf, transfer, mlp = (METHOD_LABELS[m] for m in STUDY_METHODS)
-    for task, scenarios in tasks.items():
-        for scenario in scenarios:
-            means = {label: mean_row(rows[(task, label, scenario)]) for label in (cpf, transfer, mlp)
-                     if rows.get((task, label, scenario))}
-            if cpf in means and transfer in means:
-                paper = PAPER_TABLE1.get((task, scenario), {})
-                said = f" (paper: {paper['cpf-rgr'][0]:.1f} vs {paper['transfer'][0]:.1f})" if len(paper) == 2 else ""
-                el = "shorter" if means[cpf]["el"] < means[transfer]["el"] else \
-                    "longer" if means[cpf]["el"] > means[transfer]["el"] else "as long"
-                wins = _seed_wins(rows[(task, cpf, scenario)], rows[(task, transfer, scenario)])
-                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[transfer])}{said}; CPF-RGR is ahead "
-                               f"on {wins}; its episodes are {el} ({means[cpf]['el']:.1f} vs "
-                               f"{means[transfer]['el']:.1f} steps).")
-            if cpf in means and mlp in means:
-                wins = _seed_wins(rows[(task, cpf, scenario)], rows[(task, mlp, scenario)])
-                bullets.append(f"{task} {scenario}: {_compare(means[cpf], means[mlp])}; CPF-RGR is ahead on {wins}.")
-    for task, scenarios in tasks.items():
-        tests = [str(t) for t in generalization_scenarios(Scenario.parse(scenarios[0]))]
-        pairs = [(mean_row(rows[(task, cpf, t)])["sr"], mean_row(rows[(task, transfer, t)])["sr"]) for t in tests
-                 if rows.get((task, cpf, t)) and rows.get((task, transfer, t))]
+    for task, spec in specs.items():
+        first = stages[task][0]
+        bullets += target_bullets(task, f"zero-shot (the {first} model unchanged)", dict(spec.zero_shot_targets),
+                                  "stage1", rows)
+        bigger = [s for s in spec.table_one if s != first]
+        pairs = [pair for s in bigger for pair in _seed_pairs(_seeds(rows, task, cpf, "stage1", s),
+                                                               _seeds(rows, task, mlp, "stage1", s))]
         if pairs:
-            bullets.append(f"{task} Table III: CPF-RGR's mean SR is above TRANSFER's on {sum(a > b for a, b in pairs)} "
-                           f"of {len(pairs)} test scenarios around {scenarios[0]}.")
+            bullets.append(f"{task} zero-shot against the MLP method on {', '.join(bigger)}: CPF-RGR's stage-1 model "
+                           f"is at or above the MLP's on {sum(x >= y for x, y in pairs)} of {len(pairs)} "
+                           "(seed, size) pairs.")
+        no_lstm = f"{cpf}, no LSTM"
+        for s in bigger:
+            a, b = _seeds(rows, task, no_lstm, "stage1", s), _seeds(rows, task, cpf, "stage1", s)
+            if a and b:
+                bullets.append(f"{task} {s} zero-shot: {_compare(mean_row(a), mean_row(b))}.")
+        bullets += target_bullets(task, "final policy", dict(spec.final_targets), "final", rows)
+        unseen = [s for s in final_sizes(spec, stages[task]) if size_kind(s, stages[task]) != "trained"
+                  and s not in spec.table_one]
+        seeds = [(s, r["sr"]) for s in unseen for r in _seeds(rows, task, cpf, "final", s)]
+        if seeds:
+            bullets.append(f"{task} final policy on sizes no stage trains on ({', '.join(unseen)}): "
+                           f"{sum(sr >= UNSEEN_TARGET for _, sr in seeds)} of {len(seeds)} (seed, size) results "
+                           f">= {UNSEEN_TARGET:g} %; lowest {min(sr for _, sr in seeds):.1f} % "
+                           f"({min(seeds, key=lambda x: x[1])[0]}).")
+        for scenario in spec.table_one:
+            means = {label: mean_row(_seeds(rows, task, label, "final", scenario)) for label in (cpf, transfer, mlp)
+                     if _seeds(rows, task, label, "final", scenario)}
+            for other in (transfer, mlp):
+                if cpf in means and other in means:
+                    paper = PAPER_TABLE1.get((task, scenario), {})
+                    said = f" (paper: {paper['cpf-rgr'][0]:.1f} vs {paper['transfer'][0]:.1f})" \
+                        if other == transfer and len(paper) == 2 else ""
+                    wins = _seed_wins(_seeds(rows, task, cpf, "final", scenario),
+                                      _seeds(rows, task, other, "final", scenario))
+                    bullets.append(f"{task} {scenario}, final models: {_compare(means[cpf], means[other])}{said}; "
+                                   f"CPF-RGR is ahead on {wins}; EL {means[cpf]['el']:.1f} vs "
+                                   f"{means[other]['el']:.1f}.")
     for task, items in ablations.items():
-        full = dict(items).get("full CPF-RGR (stage-1 model of Table I)")
-        if full is None:
-            continue
+        full = dict(items).get(FULL)
         for name, m in items:
-            if name.startswith("full"):
+            if full is None or name == FULL:
                 continue
-            gap = m["sr"] - full["sr"]
             sure = "within the seed spread" if _overlap(m, full) else "outside the seed spread"
             bullets.append(f"{task} ablation '{name}': {m['sr']:.1f} % vs {full['sr']:.1f} % for the full model "
-                           f"({gap:+.1f} points, {sure}).")
-    return bullets
+                           f"({m['sr'] - full['sr']:+.1f} points, {sure}).")
+    curricula = [(p, timings[p.key]) for p in points if n_stages(p) > 1 and timings[p.key]["status"] == "done"]
+    if curricula:
+        within = sum((t["train_s"] or 0) + t["eval_s"] <= CURRICULUM_MINUTES * 60 for _, t in curricula)
+        bullets.append(f"Wall time: {within} of {len(curricula)} finished curriculum trials took <= "
+                       f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, one core each).")
+    return bullets or ["No trial has finished yet."]
 
 
 INDIVIDUAL_WORDS = "per-agent credit (own potential-based distance shaping and capture credit)"
@@ -196,7 +411,7 @@ CRITIC_WORDS = {
 
 def trial_config(point: Point) -> dict[str, Any] | None:
     """The train.py arguments a trial recorded in its run folder (``config.json``), or None before it started."""
-    path = Path(point.run_dir) / "config.json"
+    path = Path(point.run_dir) / runs.CONFIG
     return json.loads(path.read_text())["args"] if path.is_file() else None
 
 
@@ -210,15 +425,23 @@ def _lr_words(config: dict) -> str:
                     else ", linearly down to 0")
 
 
-def setting_differences(points: Sequence[Point], study_steps: int) -> str:
+def budget_words(point: Point) -> str:
+    """The stages and budgets of a curriculum trial, from its command line (the preset as it was at run time)."""
+    args = point_args(point)
+    stages = " -> ".join(f"{s} ({b:,})" for s, b in zip(point.scenario.split("-"), stage_budgets(args), strict=True))
+    return f"{task_of(point)} trains {stages} env steps"
+
+
+def setting_differences(points: Sequence[Point]) -> str:
     """How the study's CPF-RGR trials differ from the paper's setting, read from the configs they recorded."""
     configs = {}
     for p in points:
-        task = p.key.split("__")[0]
         config = trial_config(p) if p.method == "cpf-rgr" and not p.variant else None
         if config is not None:
-            configs.setdefault(task, config)
-    parts = [f"a budget {PAPER_STAGE_STEPS / study_steps:.0f}x smaller per stage"]
+            configs.setdefault(task_of(p), config)
+    curricula = {task_of(p): p for p in points if p.method == "cpf-rgr" and not p.variant}
+    parts = [f"{budget_words(p)} (the paper: {PAPER_STAGE_STEPS / 1e6:.0f}M per stage over five stages)"
+             for p in curricula.values()]
     for task, c in configs.items():
         reward = c.get("reward") or TASK_REWARDS[task]
         credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
@@ -236,14 +459,15 @@ def setting_differences(points: Sequence[Point], study_steps: int) -> str:
         parts.append(f"hidden size {c['hidden_dim']}, {c['n_envs']} games x {c['n_steps']} steps per update, "
                      f"{c['n_epochs']} epochs of {c['n_minibatches']} minibatches, {_lr_words(c)}, "
                      f"entropy bonus {c['ent_coef']:g} (paper: 0.01)")
-    return (f"What differs from the paper's setting (read from the trials' config.json): {'; '.join(parts)} "
-            "(docs/cli.md says how the defaults were chosen). SR and EL are comparable with the paper's, MR is not "
-            "(another reward scale).")
+    return (f"What differs from the paper's setting (read from the trials' command lines and config.json): "
+            f"{'; '.join(parts)} (docs/cli.md says how the defaults were chosen). SR and EL are comparable with the "
+            "paper's, MR is not (another reward scale).")
 
 
-def generalization_figure(task: str, tests: Sequence[str], rows, references, path: Path) -> Path | None:
-    """SR against the number of opponents per method (means over seeds) and the greedy team, as a PNG; None when
-    no test scenario has results."""
+def generalization_figure(task: str, tests: Sequence[str], rows: Rows, references: References,
+                          path: Path) -> Path | None:
+    """SR against the number of opponents per method (final models, means over seeds) and the greedy team, as a
+    PNG; None when no test scenario has results."""
     from types import SimpleNamespace
 
     from ..plots import plot_generalization
@@ -255,75 +479,116 @@ def generalization_figure(task: str, tests: Sequence[str], rows, references, pat
     points = []
     for scenario in tests:
         for method in STUDY_METHODS:
-            label = METHOD_LABELS[method]
-            if rows.get((task, label, scenario)):
-                points.append(point(label, scenario, mean_row(rows[(task, label, scenario)])))
-        greedy = _greedy(references, task, scenario)
+            seeds = _seeds(rows, task, METHOD_LABELS[method], "final", scenario)
+            if seeds:
+                points.append(point(METHOD_LABELS[method], scenario, mean_row(seeds)))
+        refs = references_of(references, task, scenario, _episodes(rows, task, "final", scenario))
+        greedy = next((r for r in refs if r["method"] == "greedy"), None)
         if greedy is not None:
-            points.append(point(greedy["label"], scenario, greedy))
+            points.append(point(greedy["policy"], scenario, greedy))
     return plot_generalization(points, path) if points else None
 
 
-def write_study(points: Sequence[Point], references: dict[tuple[str, str], list[dict[str, Any]]], out: Path,
-                command: str, study_steps: int, seeds: Sequence[int], wall_s: float, machine: str,
-                variants: Sequence[str]) -> Path:
-    """Write ``out`` (RESULTS.md) and, per task, a curve PNG and a generalisation PNG beside it; return ``out``."""
+def _curves(task: str, points: Sequence[Point], out: Path) -> str:
     from ..plots import plot_seed_bands
 
+    groups: dict[str, dict[str, list[Path]]] = {}
+    for p in points:
+        if task_of(p) == task and (Path(p.run_dir) / runs.PROGRESS).is_file():
+            panel = f"{task}: ablations ({p.scenario})" if p.variant else f"{task}: curriculum {p.scenario}"
+            groups.setdefault(panel, {}).setdefault(p.label, []).append(Path(p.run_dir))
+    figure = out.with_name(f"{out.stem}_{task}_curves.png")
+    if not groups:
+        return f"{task}: no curves recorded yet."
+    try:
+        plot_seed_bands(groups, figure)
+    except ValueError:
+        return f"{task}: no curves recorded yet."
+    return (f"![{task} curves]({figure.name}) Training SR (last 100 episodes) against env steps, mean of seeds with "
+            "the range over seeds as a band; the curriculum panel switches team size at each stage's budget.")
+
+
+def _sorted_sizes(scenarios: Sequence[str]) -> list[str]:
+    return sorted(dict.fromkeys(scenarios), key=_scenario_key)
+
+
+def task_sections(task: str, spec: StudyTask, stages: list[str], points: Sequence[Point], rows: Rows,
+                  references: References, out: Path) -> tuple[list[str], list[tuple[str, dict]]]:
+    """The sections of one task, and the ablation means the reading compares."""
+    first, last = stages[0], stages[-1]
+    methods = [METHOD_LABELS[m] for m in STUDY_METHODS]
+    variants = [f"{METHOD_LABELS['cpf-rgr']}, {v}" for v in study_variants(points, task)]
+    cases = table_three_cases(task, [Scenario.parse(s) for s in stages])
+    across = _sorted_sizes(final_sizes(spec, [Scenario.parse(s) for s in stages]))
+    lines = [f"## Table I: {task}, the final curriculum policies ({' -> '.join(stages)})",
+             table_one(task, spec.table_one, stages, points, rows, references),
+             f"## Zero-shot: {task}, the {first} models (stage 1 = the default run) on bigger teams, unchanged",
+             "Each cell: the mean SR of the seeds [95 % t interval]; then every seed's SR in seed order. The ablations "
+             "are CPF-RGR trained on the same scenario with the same budget.",
+             sizes_table(task, [*methods, *variants], "stage1", spec.table_one, [first], points, rows, references),
+             f"## One policy for every size: {task}, the final models ({last}) on every size",
+             "trained: a stage of the curriculum; between / beyond: team sizes no stage trains on, inside or outside "
+             "the stages' range. Forgetting shows as a trained size below its zero-shot cell above.",
+             sizes_table(task, methods, "final", across, stages, points, rows, references),
+             f"## Table III: {task}, the final models with fewer and more opponents and agents",
+             "Around every stage (and every training scenario of the paper's Table III), the same policy against 2 "
+             "fewer to 2 more opponents and with one agent fewer and more.",
+             table_three(task, cases, stages, rows, references)]
+    tests = list(dict.fromkeys(t for v in cases.values() for t in v))
+    figure_path = out.with_name(f"{out.stem}_{task}_generalization.png")
+    figure = generalization_figure(task, tests, rows, references, figure_path)
+    if figure is not None:
+        lines.append(f"![{task} generalisation]({figure.name}) Fig. 4 style: the final models' SR (mean of seeds, "
+                     "95 % t interval) against the number of opponents, one line per method and team size, beside "
+                     "the greedy team (Wilson interval).")
+    table, means = ablation_table(task, first, points, rows)
+    steps = next((f"{sum(stage_budgets(point_args(p))):,} env steps" for p in points
+                  if p.variant and task_of(p) == task), "none trained")
+    lines += [f"## Ablations: {task} {first}, the default run's budget ({steps})", table]
+    return lines, means
+
+
+def curricula_words(points: Sequence[Point]) -> str:
+    """The train.py options that give each task's curriculum trials their stages and budgets (what follows
+    ``--seed`` in a trial's command line)."""
+    size = {task_of(p): p.command[p.command.index("--seed") + 2:] for p in points if not p.variant}
+    return "; ".join(f"{task}: `train.py {' '.join(argv)}`" for task, argv in size.items())
+
+
+def write_study(points: Sequence[Point], references: References, out: Path, command: str, study: str,
+                seeds: Sequence[int], wall_s: float, machine: str) -> Path:
+    """Write ``out`` (RESULTS.md) and, per task, a curve PNG and a generalisation PNG beside it; return ``out``."""
     rows = study_rows(points)
-    refs = {key: [reference_row(r) for r in value] for key, value in references.items()}
-    curricula = {p.key.split("__")[0]: p.scenario for p in points if not p.variant}
-    tasks = {task: _scenarios_of(curriculum) for task, curriculum in curricula.items()}
-    episodes = next((r["episodes"] for v in rows.values() for r in v), 0)
+    specs = {spec.task: spec for spec in STUDIES[study] if any(task_of(p) == spec.task for p in points)}
+    stages = {task: next(p.scenario.split("-") for p in points if task_of(p) == task and not p.variant)
+              for task in specs}
+    timings = {p.key: trial_timing(p) for p in points}
+    pending = [p for p in points if timings[p.key]["status"] != "done"]
+    episodes = sorted({r["episodes"] for v in rows.values() for r in v}, reverse=True)
     lines = [
         "# Reproduction study: CPF-RGR, TRANSFER and MLP on the paper's tasks",
         f"Generated by `{command}` on {time.strftime('%Y-%m-%d')} from the run folders it wrote; do not edit by hand. "
-        f"Total wall time {wall_s / 60:.0f} min on {machine} (two trials at a time).",
-        f"Every cell: {len(seeds)} seeds ({', '.join(map(str, seeds))}), {episodes} test episodes per seed (test "
-        f"seed 10000: every method and the reference teams play the same episodes). Per-seed SR intervals are Wilson "
-        "intervals over the test episodes; **mean of seeds** rows give a 95 % t interval across the seeds; MR and EL "
-        "are mean ± 95 % half-width. MR is the team reward (training may use another, see docs/cli.md).",
-        f"Budget: {study_steps:,} env steps per curriculum stage (the paper: 5000 updates of 128 x 128 = "
-        f"{PAPER_STAGE_STEPS / 1e6:.0f}M per stage). The second scenario of each task starts from the first one's "
-        "weights (the paper's curriculum by model load); its row is the final model, the first scenario's row the "
-        "stage-1 model.",
+        f"{len(points) - len(pending)} of {len(points)} trials finished"
+        f"{'; cells of the others say pending (run the same command again to continue)' if pending else ''}.",
+        f"Every cell: seeds {', '.join(map(str, seeds))}; test episodes per seed: "
+        f"{' or '.join(map(str, episodes)) or PENDING} (the training scenarios and the Table I sizes get the most, "
+        "the other sizes at most 500); test seed 10000, so every method and the reference teams play the same "
+        "episodes of a scenario. Per-seed SR intervals are Wilson intervals over the test episodes; **mean of "
+        "seeds** give a 95 % t interval across the seeds; MR and EL are mean ± 95 % half-width. MR is the team "
+        "reward (training may use another, see docs/cli.md).",
+        f"Every method trains the task's curriculum ({curricula_words(points)}): stage 1 is the default run, each "
+        "later stage starts from the one before (the paper's curriculum by model load). Table I and the across-size "
+        "table test the final model, the zero-shot table the stage-1 model.",
     ]
-    for task, scenarios in tasks.items():
-        lines += [f"## Table I: {task}", table_one(task, scenarios, rows, refs)]
-    for task, scenarios in tasks.items():
-        trained = scenarios[0]
-        tests = [str(s) for s in generalization_scenarios(Scenario.parse(trained))]
-        lines += [f"## Table III: {task}, the stage-1 models ({trained}) on other team sizes, unchanged",
-                  table_three(task, trained, tests, rows, refs)]
-        figure = generalization_figure(task, tests, rows, refs, out.with_name(f"{out.stem}_{task}_generalization.png"))
-        if figure is not None:
-            lines.append(f"![{task} generalisation]({figure.name}) Fig. 4 style: the stage-1 models' SR (mean of "
-                         "seeds, 95 % t interval) against the number of opponents at the trained team size, beside the "
-                         "greedy team (Wilson interval).")
     ablation_means = {}
-    for task, scenarios in tasks.items():
-        table, means = ablation_table(task, scenarios[0], variants, rows)
-        ablation_means[task] = means
-        lines += [f"## Ablations: {task} {scenarios[0]}, {study_steps:,} env steps (the budget of one stage)",
-                  table]
-    lines.append("## Learning curves")
-    for task in tasks:
-        groups: dict[str, dict[str, list[Path]]] = {}
-        for p in points:
-            if p.key.split("__")[0] != task:
-                continue
-            panel = f"{task}: ablations ({p.scenario})" if p.variant else f"{task}: curriculum {p.scenario}"
-            groups.setdefault(panel, {}).setdefault(p.label, []).append(Path(p.run_dir))
-        figure = out.with_name(f"{out.stem}_{task}_curves.png")
-        try:
-            plot_seed_bands(groups, figure)
-            lines.append(f"![{task} curves]({figure.name}) Training SR (last 100 episodes) against env steps, mean of "
-                         "seeds with the range over seeds as a band; the curriculum switches scenario halfway.")
-        except ValueError:
-            lines.append(f"{task}: no curves recorded.")
-    lines.append("## Reading")
-    lines.append("\n".join(f"- {b}" for b in reading(tasks, rows, ablation_means)))
-    lines.append(setting_differences(points, study_steps))
+    for task, spec in specs.items():
+        section, ablation_means[task] = task_sections(task, spec, stages[task], points, rows, references, out)
+        lines += section
+    lines += ["## Wall time", wall_summary(points, timings, wall_s, machine), wall_table(points, timings),
+              "## Learning curves", *(_curves(task, points, out) for task in specs),
+              "## Reading", "\n".join(f"- {b}" for b in reading(specs, stages, rows, ablation_means, points, timings)),
+              setting_differences(points)]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n\n".join(lines) + "\n")
     return out
+

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -109,24 +111,44 @@ def run_trial(config: dict[str, Any]) -> None:
         _report(_final_metrics(rows, run_dir))
 
 
-def run_evaluations(evaluations, run_dir: Path) -> None:
+TIMING_FILE = "timing.json"
+
+
+def _record_timing(run_dir: Path, name: str, seconds: float) -> None:
+    """Seconds each evaluation of a trial took and the machine it ran on, in ``RUN/eval/timing.json`` (the study's
+    wall-time table adds them to the training time the trainer state records)."""
+    from ..machine import describe
+
+    path = run_dir / runs.EVAL / TIMING_FILE
+    timing = json.loads(path.read_text()) if path.is_file() else {}
+    timing.setdefault("evaluations", {})[name] = round(seconds, 1)
+    timing["machine"] = describe()
+    path.write_text(json.dumps(timing, indent=2))
+
+
+def run_evaluations(evaluations: Sequence[Sequence[Any]], run_dir: Path) -> None:
     """The extra evaluations of a study trial (``Point.evaluations``), each written once to ``RUN/eval/{name}.*``
-    with the run's own test settings (``--eval-episodes``, ``--eval-envs``, the test seed of train.py)."""
+    with the run's own test settings (``--eval-episodes`` capped by the evaluation's ``max_episodes``,
+    ``--eval-envs``, the test seed of train.py), so a trial killed between two of them redoes only the missing."""
     from ..config import parse_scenarios
     from ..evaluation import evaluate
     from ..model import resolve_device
     from ..tables import generalization_table, results_table, write_results
+    from .config import Evaluation
 
     args, _ = runs.load_config(run_dir) if evaluations else (None, None)
-    for name, stage, scenarios in evaluations:
-        if (run_dir / runs.EVAL / f"{name}.json").is_file():
+    for evaluation in (Evaluation(*e) for e in evaluations):
+        if not args.eval_episodes or (run_dir / runs.EVAL / f"{evaluation.name}.json").is_file():
             continue
-        model = next((run_dir / runs.STAGES).glob(f"stage{stage}_*.zip"))
+        start = time.monotonic()
+        episodes = min(args.eval_episodes, evaluation.max_episodes or args.eval_episodes)
+        model = next((run_dir / runs.STAGES).glob(f"stage{evaluation.stage}_*.zip"))
         policy = runs.resolve_policy(str(model))
-        summaries = evaluate(args.task, parse_scenarios(scenarios), [policy], (), args.eval_episodes,
+        summaries = evaluate(args.task, parse_scenarios(evaluation.scenarios), [policy], (), episodes,
                              args.eval_envs, seed=TEST_SEED, max_cycles=args.max_cycles,
                              device=resolve_device(args.device))
-        title = f"{args.task}, stage {stage} model of {run_dir.name}, {args.eval_episodes} test episodes (95% CI)"
+        title = f"{args.task}, stage {evaluation.stage} model of {run_dir.name}, {episodes} test episodes (95% CI)"
         table = generalization_table(summaries, title) if len(summaries) > 1 else results_table(summaries, title)
-        write_results(summaries, run_dir / runs.EVAL, table, stem=name)
+        write_results(summaries, run_dir / runs.EVAL, table, stem=evaluation.name)
+        _record_timing(run_dir, evaluation.name, time.monotonic() - start)
         print(table, flush=True)
