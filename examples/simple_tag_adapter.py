@@ -14,9 +14,13 @@ A catch is one adversary touching one good agent at one step, which is what simp
 (they all get the same). The table gives both per test episode with 95 % t intervals, the episodes with at least
 one catch with a Wilson interval, and the training's wall and CPU time (``--eval-every`` adds a learning curve).
 
-    python examples/simple_tag_adapter.py --env-steps 150000
-    python examples/simple_tag_adapter.py --env-steps 150000 --no-landmarks
-    python examples/simple_tag_adapter.py --method mlp --env-steps 150000
+    python examples/simple_tag_adapter.py                        # CPF-RGR with landmarks, 81,920 env steps
+    python examples/simple_tag_adapter.py --no-landmarks
+    python examples/simple_tag_adapter.py --method transfer --seed 1
+    python examples/simple_tag_adapter.py --env-steps 90000 --eval-every 10000   # the pilot's learning curve
+
+``bench/simple_tag_study.py`` runs every method on 3 seeds and writes the table of docs/plugin.md ("Learning on
+simple_tag").
 """
 
 from __future__ import annotations
@@ -68,13 +72,14 @@ class Args:
     """episode length (mpe2's default)"""
     prey: str = "flee"
     """good-agent policy inside the adapter: 'flee' or 'random'"""
-    env_steps: int = 150_000
-    """training budget in environment steps (one step of one game; SB3 counts num_adversaries rows per step)"""
+    env_steps: int = 81_920
+    """training budget in environment steps (one step of one game; SB3 counts num_adversaries rows per step); the
+    study's, where the pilot's catches flattened"""
     n_envs: int = recipes.TUNED.n_envs
     """copies of simple_tag in training (each gives one VecEnv row per adversary); the recipe's"""
     n_steps: int = recipes.TUNED.n_steps
     """steps per copy in one rollout; the recipe's"""
-    test_episodes: int = 500
+    test_episodes: int = 400
     """test episodes of the final evaluation (a multiple of test_envs)"""
     test_envs: int = 20
     """copies of simple_tag in the evaluation"""
