@@ -176,7 +176,9 @@ def seed_mean(results: list[dict[str, Any]]) -> dict[str, float]:
     out: dict[str, float] = {}
     for key, name in (("catches", "catches"), ("ret", "ret"), ("caught", "caught")):
         out[name], out[f"{name}_ci"] = mean_ci([r["summary"][key] for r in results])
-    out["caught_low"], out["caught_high"] = out["caught"] - out["caught_ci"], out["caught"] + out["caught_ci"]
+    # A t interval over a few percentages can leave [0, 100]; the rate cannot.
+    out["caught_low"] = max(0.0, out["caught"] - out["caught_ci"])
+    out["caught_high"] = min(100.0, out["caught"] + out["caught_ci"])
     return out
 
 
