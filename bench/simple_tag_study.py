@@ -177,8 +177,9 @@ def seed_mean(results: list[dict[str, Any]]) -> dict[str, float]:
     for key, name in (("catches", "catches"), ("ret", "ret"), ("caught", "caught")):
         out[name], out[f"{name}_ci"] = mean_ci([r["summary"][key] for r in results])
     # A t interval over a few percentages can leave [0, 100]; the rate cannot.
-    out["caught_low"] = max(0.0, out["caught"] - out["caught_ci"])
-    out["caught_high"] = min(100.0, out["caught"] + out["caught_ci"])
+    half = out["caught_ci"]
+    out["caught_low"] = math.nan if math.isnan(half) else max(0.0, out["caught"] - half)
+    out["caught_high"] = math.nan if math.isnan(half) else min(100.0, out["caught"] + half)
     return out
 
 

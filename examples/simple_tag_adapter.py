@@ -241,7 +241,9 @@ TABLE_HEADER = ("| row | seed | catches / episode | adversary return / episode |
 
 def table_line(row: str, seed: str, s: dict[str, float], wall: float | None = None, cpu: float | None = None) -> str:
     """A markdown row: means ± 95 % half-widths, the catch rate with its Wilson interval, times in minutes."""
-    caught = f"{s['caught']:.1f} [{s['caught_low']:.1f}, {s['caught_high']:.1f}]" if "caught" in s else "-"
+    caught = f"{s['caught']:.1f} [{s['caught_low']:.1f}, {s['caught_high']:.1f}]"
+    if math.isnan(s["caught_low"]):
+        caught = f"{s['caught']:.1f} [n/a]"  # one seed: no interval over seeds
     times = [f"{t / 60:.1f}" if t is not None else "-" for t in (wall, cpu)]
     return (f"| {row} | {seed} | {fmt(s['catches'], s['catches_ci'])} | {fmt(s['ret'], s['ret_ci'], 1)} "
             f"| {caught} | {times[0]} | {times[1]} |")
