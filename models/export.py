@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from rgr_cli.checkpoints import TRAINER_MEMBER, model_archive
     from sb3_rgr import RGRPPO
+    from sb3_rgr.transfer import saved_policy_kwargs
 
     th.set_num_threads(1)
     source = opts.run / "model.zip"
@@ -53,10 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         state = json.loads(archive.read(TRAINER_MEMBER))
     state.pop("format", None)
     overrides = dict(opts.set)
-    model = RGRPPO.load(source, device="cpu")
+    custom = {"policy_kwargs": {**saved_policy_kwargs(source), **overrides}} if overrides else None
+    model = RGRPPO.load(source, device="cpu", custom_objects=custom)
     if overrides:
-        model = RGRPPO.load(source, device="cpu", custom_objects={"policy_kwargs": {**model.policy_kwargs,
-                                                                                   **overrides}})
         state["args"] = {**state["args"], **overrides}
         state["exported_with"] = overrides
     target = opts.out_dir / f"{state['task']}_{state['method']}_{state['scenario']}.zip"

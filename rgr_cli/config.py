@@ -371,8 +371,14 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     _require(args.hidden_dim % args.n_heads == 0,
              f"--hidden-dim ({args.hidden_dim}) must be a multiple of --n-heads ({args.n_heads})")
-    if args.stage_steps:
-        pass  # checked below; it takes precedence over both other budgets
+    if args.stage_steps:  # it takes precedence over both other budgets
+        steps = parse_stage_steps(args.stage_steps)
+        _require(len(steps) == len(stages),
+                 f"--stage-steps gives {len(steps)} budgets for {len(stages)} stages ({args.stage_steps!r})")
+        for budget in steps:
+            _require(budget > 0 and budget % args.n_envs == 0,
+                     f"every --stage-steps budget must be a positive multiple of --n-envs ({args.n_envs}), "
+                     f"got {budget}")
     elif args.total_timesteps is not None:
         _require(args.total_timesteps > 0, f"--total-timesteps must be > 0, got {args.total_timesteps}")
         per_stage_quantum = args.n_envs * len(stages)
@@ -386,14 +392,6 @@ def validate_train(args: TrainArgs) -> None:
                  "give a budget: --total-timesteps or --updates-per-stage")
     if args.updates_per_stage is not None:
         _require(args.updates_per_stage >= 1, f"--updates-per-stage must be >= 1, got {args.updates_per_stage}")
-    if args.stage_steps:
-        steps = parse_stage_steps(args.stage_steps)
-        _require(len(steps) == len(stages),
-                 f"--stage-steps gives {len(steps)} budgets for {len(stages)} stages ({args.stage_steps!r})")
-        for budget in steps:
-            _require(budget > 0 and budget % args.n_envs == 0,
-                     f"every --stage-steps budget must be a positive multiple of --n-envs ({args.n_envs}), "
-                     f"got {budget}")
     _require(1 <= args.start_stage <= len(stages),
              f"--start-stage must be in [1, {len(stages)}] (the stages of this run), got {args.start_stage}")
     _require(args.start_stage == 1 or args.init_from is not None,

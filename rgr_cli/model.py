@@ -54,9 +54,9 @@ def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
     kwargs = recipes.policy_kwargs(args.method, first_stage.n_agents, first_stage.n_opponents, settings_of(args))
     init = init_model_path(args)
     if init is not None:
-        from stable_baselines3.common.save_util import load_from_zip_file
+        from sb3_rgr.transfer import saved_policy_kwargs
 
-        saved = load_from_zip_file(init, load_data=True, device="cpu")[0].get("policy_kwargs", {})
+        saved = saved_policy_kwargs(init)
         kwargs.update({k: saved[k] for k in SLOT_KWARGS if k in kwargs and k in saved})
     return kwargs
 
