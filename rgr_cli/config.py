@@ -228,6 +228,9 @@ class TrainArgs:
     """Parallel games of that evaluation."""
     torch_threads: int = 1
     """torch.set_num_threads (0: leave torch's default)."""
+    workers: int = 1
+    """Training processes (data-parallel PPO, one per core; CPU only): each plays --n-envs / workers of the games
+    and trains on its share of every minibatch, the gradients averaged between them; the same PPO update sizes."""
     progress: bool = True
     """Show a live progress bar (a line per checkpoint instead when stderr is not a terminal)."""
 
@@ -369,6 +372,11 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("n_hops", "gif_every", "eval_episodes", "torch_threads", "seed"):
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    _require(args.workers >= 1, f"--workers must be >= 1, got {args.workers}")
+    if args.workers > 1:
+        _require(args.n_envs % args.workers == 0,
+                 f"--n-envs ({args.n_envs}) must be a multiple of --workers ({args.workers}): each plays a share")
+        _require(args.device != "cuda", "--workers > 1 runs on the CPU (gloo); drop --device cuda")
     _require(args.hidden_dim % args.n_heads == 0,
              f"--hidden-dim ({args.hidden_dim}) must be a multiple of --n-heads ({args.n_heads})")
     if args.stage_steps:  # it takes precedence over both other budgets

@@ -91,6 +91,16 @@ class _StepCallback(BaseCallback):
         return True
 
 
+def _agreed(flag: bool) -> bool:
+    """Rank 0's ``flag`` on every data-parallel rank (a stage ends on all of them at the same update)."""
+    import torch as th
+    import torch.distributed as dist
+
+    value = th.tensor([float(flag)])
+    dist.broadcast(value, src=0)
+    return bool(value.item())
+
+
 class Trainer:
     """Runs (or resumes) the training described by ``args`` in ``run_dir``.
 
@@ -98,6 +108,8 @@ class Trainer:
     :param run_dir: the run folder (created)
     :param name: the run name
     :param resume_from: ``(checkpoint path, trainer state)`` of a resumed run
+    :param rank: this process's rank among ``args.workers`` data-parallel processes (``torch.distributed`` is set
+        up by the caller); rank 0 writes the run folder, the others only train
     :param on_update: called after every PPO update with ``{"env_steps", "updates", "stage", "success" (rolling
         success fraction, ``None`` before the first finished episode), "return" (mean episode return of the last
         100 episodes, or ``None``), "checkpoint" (path written by this update, or ``None``), "done" (last update of
@@ -106,25 +118,28 @@ class Trainer:
 
     def __init__(self, args: TrainArgs, run_dir: Path, name: str,
                  resume_from: tuple[Path, dict[str, Any]] | None = None,
-                 on_update: Callable[[dict[str, Any]], None] | None = None):
+                 on_update: Callable[[dict[str, Any]], None] | None = None, rank: int = 0):
         self.args, self.run_dir, self.name = args, run_dir, name
+        self.rank, self.world = rank, args.workers
         self.on_update = on_update
         self.stages = stages_of(args)
         self.budgets = stage_budgets(args)
-        self.device = resolve_device(args.device)
+        self.device = "cpu" if self.world > 1 else resolve_device(args.device)
         self.resume_from = resume_from
         self.first_stage = args.start_stage - 1
         # A run that skips stages starts as if the stage before its first had just ended.
         fresh = TrainerState(stage=self.first_stage - 1, stage_done=True) if self.first_stage else TrainerState()
         self.state = TrainerState.from_dict(resume_from[1]) if resume_from else fresh
         self.checkpoints = CheckpointManager(run_dir / runs.CHECKPOINTS, args.keep_checkpoints, warn=self._say)
-        self.progress = Progress(sum(self.budgets[self.first_stage:]), self.state.steps, enabled=args.progress)
+        self.progress = Progress(sum(self.budgets[self.first_stage:]), self.state.steps,
+                                 enabled=args.progress and rank == 0)
         self.tracker = None
         self.model = None
         self._clock = time.monotonic()
 
     def _say(self, message: str) -> None:
-        self.progress.write(message)
+        if self.rank == 0:
+            self.progress.write(message)
 
     def _trainer_state(self, scenario: Scenario) -> dict[str, Any]:
         self.state.elapsed_s += time.monotonic() - self._clock
@@ -149,6 +164,8 @@ class Trainer:
 
     def run(self) -> Path:
         """Train every remaining stage; return the final model's path (``RUN/model.zip``)."""
+        if self.rank:
+            return self._run_worker()
         if self.args.track:
             self._start_tracking()
         # Whatever an earlier process logged after the checkpoint (everything, for a fresh run) is dropped.
@@ -180,13 +197,24 @@ class Trainer:
             if self.tracker is not None:
                 self.tracker.finish(exit_code)
 
+    def _run_worker(self) -> Path:
+        """Rank > 0: the same stages and updates as rank 0, on its own games, writing nothing."""
+        from stable_baselines3.common.logger import Logger
+
+        first = self.state.stage + (1 if self.state.stage_done else 0)
+        for s in range(first, len(self.stages)):
+            self._run_stage(s, Logger(folder=None, output_formats=[]))
+        return self.run_dir / runs.MODEL
+
     def _run_stage(self, s: int, logger: RunLogger) -> None:
         args, scenario, budget = self.args, self.stages[s], self.budgets[s]
         label = f"stage {s + 1}/{len(self.stages)} {scenario}" if len(self.stages) > 1 else str(scenario)
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
-        seed = args.seed + 1000 * s + (self.state.updates if resuming else 0)
-        env = make_env(args.task, scenario, args.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
+        seed = args.seed + 1000 * s + (self.state.updates if resuming else 0) + 7919 * self.rank
+        # Each data-parallel rank plays its share of the games and builds its minibatches from them.
+        local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
+        env = make_env(args.task, scenario, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
                        gamma=shaping_gamma_of(args), clock=args.clock)
         if resuming:
             from sb3_rgr import RGRPPO
@@ -199,9 +227,10 @@ class Trainer:
             model.set_random_seed(seed)
             self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
         else:
-            model = build_model(args, env, scenario, seed, self.device)
+            model = build_model(local, env, scenario, seed, self.device)
+            # The other ranks take rank 0's weights below (the stage files are rank 0's to write).
             source = self._stage_path(s - 1) if s > 0 else init_model_path(args)
-            if source is not None:
+            if source is not None and self.rank == 0:
                 from sb3_rgr import load_into
 
                 try:
@@ -211,12 +240,17 @@ class Trainer:
                 self._say(f"{label}: initialised from {source}")
             self.state = dataclasses.replace(self.state, stage=s, stage_start=self.state.steps, stage_updates=0,
                                              stage_done=False)
+        if self.world > 1:
+            from sb3_rgr.rgr_ppo.data_parallel import GradientAverager, broadcast_parameters
+
+            broadcast_parameters(model.policy)
+            model.gradient_reducer = GradientAverager(model.policy)
         self.model = model
         model.set_logger(logger)
-        start, n_agents = self.state.stage_start, scenario.n_agents
-        # SB3 counts agent rows; the logs count environment steps from the start of the run.
+        start, n_agents, world = self.state.stage_start, scenario.n_agents, self.world
+        # SB3 counts this rank's agent rows; the logs count environment steps (all ranks') from the start of the run.
         base_steps, base_rows = self.state.steps, model.num_timesteps
-        logger.to_env_steps = lambda rows: base_steps + (rows - base_rows) // n_agents
+        logger.to_env_steps = lambda rows: base_steps + (rows - base_rows) // n_agents * world
         callback = _StepCallback(self.progress, args.n_envs, lambda: f"at {self.progress.done} env steps ({label})")
         full_steps = args.n_steps
 
@@ -240,7 +274,8 @@ class Trainer:
             self.state.stage_updates += 1
             logger.record("time/env_steps_per_s", n_steps * args.n_envs / dt)
             # One row per update: this rollout's episode statistics with the losses of training on it.
-            model.dump_logs()
+            if self.rank == 0:
+                model.dump_logs()
             success = self._rolling_success(model)
             self.progress.set_success(success)
             finished = self.state.steps - start >= budget
@@ -250,6 +285,8 @@ class Trainer:
                 self._say(f"{label}: success rate {100 * success:.1f}% >= {100 * args.stage_until_success:.1f}% "
                           f"after {self.state.stage_updates} updates; next stage")
                 finished = True
+            if self.world > 1:
+                finished = _agreed(finished)
             if finished:
                 resize_rollout(model, full_steps)
                 self.state.stage_done = True
@@ -257,6 +294,10 @@ class Trainer:
                     "stage": s + 1, "scenario": str(scenario), "updates": self.state.stage_updates,
                     "env_steps": self.state.steps - start, "success_rate": success,
                 })
+            if self.rank:
+                if finished:
+                    break
+                continue
             checkpoint = None
             if finished or self.state.updates % args.checkpoint_every == 0:
                 checkpoint = self._checkpoint(model, scenario)
@@ -266,9 +307,15 @@ class Trainer:
                 self.on_update(self._progress_report(model, s, success, checkpoint, finished))
             if finished:
                 break
-        stage_file = self._stage_path(s)
-        stage_file.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(stage_file, model_archive(model, self._trainer_state(scenario)))
+        if self.world > 1:
+            from sb3_rgr.rgr_ppo.data_parallel import parameters_agree
+
+            if not parameters_agree(model.policy):
+                raise RuntimeError(f"the data-parallel ranks' weights differ at the end of {label}")
+        if self.rank == 0:
+            stage_file = self._stage_path(s)
+            stage_file.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(stage_file, model_archive(model, self._trainer_state(scenario)))
         env.close()
 
     @staticmethod

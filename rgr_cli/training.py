@@ -36,6 +36,7 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
     from . import runs
     from .checkpoints import CheckpointError, CheckpointManager
     from .guards import NonFiniteError
+    from .parallel import data_parallel
     from .trainer import Trainer, stage_budgets
 
     run_dir = invocation.run_dir
@@ -59,7 +60,8 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
           f"{args.n_envs} games x {args.n_steps} steps per update -> {run_dir}", flush=True)
     trainer = Trainer(args, run_dir, invocation.name, resume_from, on_update=on_update)
     try:
-        final = trainer.run()
+        with data_parallel(args, run_dir, invocation.name, resume_from):
+            final = trainer.run()
     except NonFiniteError as exc:
         last = manager.list()
         kept = f"; the last good checkpoint is {last[-1].path}" if last else ""

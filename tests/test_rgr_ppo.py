@@ -123,8 +123,9 @@ def test_train_is_a_small_diff_of_ppo_train():
         line for line in difflib.unified_diff(ppo, ours, lineterm="", n=0)
         if line[:1] in "+-" and not line.startswith(("+++", "---"))
     ]
-    assert 0 < len(changed) <= 16, "\n".join(changed)
+    assert 0 < len(changed) <= 18, "\n".join(changed)
     assert any("prediction_loss" in line for line in changed)
+    assert any("self.gradient_reducer()" in line for line in changed)
 
 
 def test_pred_coef_zero_beta_zero_gives_ppos_update():

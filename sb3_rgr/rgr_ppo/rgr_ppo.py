@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -74,6 +75,10 @@ class RGRPPO(PPO):
     :param beta: weight of the intrinsic reward (logged as ``rollout/intrinsic_reward``), 0 disables it
     :param intrinsic_sign: -1 rewards accurate prediction, +1 rewards prediction error
     :param kwargs: see :class:`~stable_baselines3.ppo.PPO` for the other arguments
+
+    ``gradient_reducer`` (an attribute, not saved; ``None`` by default) is called after every ``loss.backward()``,
+    before the gradient clipping: data-parallel training sets it to a
+    :class:`~sb3_rgr.rgr_ppo.data_parallel.GradientAverager`.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -117,6 +122,7 @@ class RGRPPO(PPO):
         self.pred_coef = pred_coef
         self.beta = beta
         self.intrinsic_sign = intrinsic_sign
+        self.gradient_reducer: Callable[[], None] | None = None
         super().__init__(
             policy,
             env,
@@ -169,6 +175,10 @@ class RGRPPO(PPO):
         super()._setup_model()
         # Saved with the model, so that load_for_env rebuilds the same input width on another team size.
         self.policy_kwargs = {**self.policy_kwargs, **self.policy.size_kwargs()}
+
+    def _excluded_save_params(self) -> list[str]:
+        # A reducer belongs to one process group of one run: never saved.
+        return [*super()._excluded_save_params(), "gradient_reducer"]
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed python, numpy, torch, the action space and the env (see :func:`seed_vec_env`)."""
@@ -382,6 +392,8 @@ class RGRPPO(PPO):
                 # Optimization step
                 self.policy.optimizer.zero_grad()
                 loss.backward()
+                if self.gradient_reducer is not None:  # data-parallel ranks average their gradients here
+                    self.gradient_reducer()
                 # Clip grad norm
                 th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()

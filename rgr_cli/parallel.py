@@ -1,0 +1,113 @@
+"""The data-parallel processes of ``train.py --workers W``: rank 0 is the calling process, ranks 1 .. W-1 are
+spawned here, and all of them meet in one gloo process group (a rendezvous file in a fresh temporary folder).
+
+Every rank runs the same :class:`~rgr_cli.trainer.Trainer`; the ranks above 0 write nothing. A rank that fails takes
+the others down with it: the survivors' next collective fails on the closed connection; a watchdog thread ends rank
+0 when a spawned rank exits with an error (it may do so before joining the group, where rank 0 would wait for it),
+and ends a spawned rank whose parent is gone; rank 0 stops the spawned processes whatever happens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import multiprocessing
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from .config import TrainArgs
+
+TIMEOUT = datetime.timedelta(minutes=30)
+"""How long a collective waits for a rank that neither answers nor closes its connection."""
+
+
+def _join_group(rank: int, world: int, rendezvous: str) -> None:
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world, timeout=TIMEOUT)
+
+
+def _watch(failed: Callable[[], str | None]) -> None:
+    """End this process (exit status 1) as soon as ``failed()`` returns a reason; checked twice a second."""
+
+    def loop() -> None:
+        while True:
+            reason = failed()
+            if reason is not None:
+                print(f"error: {reason}", file=sys.stderr, flush=True)
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=loop, name="sb3-rgr-watchdog", daemon=True).start()
+
+
+def _worker(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[Path, dict[str, Any]] | None, rank: int,
+            rendezvous: str) -> None:
+    import torch as th
+    import torch.distributed as dist
+
+    from .trainer import Trainer
+
+    parent = os.getppid()
+    _watch(lambda: "rank 0 is gone" if os.getppid() != parent else None)
+    if args.torch_threads:
+        th.set_num_threads(args.torch_threads)
+    _join_group(rank, args.workers, rendezvous)
+    try:
+        Trainer(args, run_dir, name, resume_from, rank=rank).run()
+    finally:
+        dist.destroy_process_group()
+
+
+@contextlib.contextmanager
+def data_parallel(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[Path, dict[str, Any]] | None,
+                  target: Callable[..., None] | None = None) -> Iterator[None]:
+    """Within the block this process is rank 0 of ``args.workers`` ranks (nothing happens for one worker).
+
+    :param target: what the spawned ranks run, called as ``target(args, run_dir, name, resume_from, rank,
+        rendezvous)`` (default: the rank's share of the training)
+    """
+    if args.workers == 1:
+        yield
+        return
+    import torch.distributed as dist
+
+    folder = Path(tempfile.mkdtemp(prefix="sb3_rgr_rendezvous_"))
+    rendezvous = str(folder / "group")
+    context = multiprocessing.get_context("spawn")
+    workers = [
+        context.Process(target=target or _worker, args=(args, run_dir, name, resume_from, rank, rendezvous),
+                        daemon=True, name=f"sb3-rgr-rank{rank}")
+        for rank in range(1, args.workers)
+    ]
+    try:
+        for worker in workers:
+            worker.start()
+
+        def failed() -> str | None:
+            for worker in workers:
+                if worker.exitcode:  # None while it runs, 0 once it finished
+                    return f"data-parallel {worker.name} exited with status {worker.exitcode}"
+            return None
+
+        _watch(failed)
+        _join_group(0, args.workers, rendezvous)
+        try:
+            yield
+        finally:
+            dist.destroy_process_group()
+        for worker in workers:
+            worker.join(timeout=60)
+    finally:
+        for worker in workers:
+            if worker.is_alive():
+                worker.terminate()
+                worker.join()
+        shutil.rmtree(folder, ignore_errors=True)

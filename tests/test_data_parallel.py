@@ -1,0 +1,131 @@
+"""Data-parallel PPO (``train.py --workers``): the gradient average, identical ranks, resume, failures."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import pytest
+import torch as th
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from rgr_cli.errors import CLIError
+from rgr_cli.parsing import parse_train
+from tests.test_train_cli import TINY, model_data, train, trainer_state
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str) -> None:
+    from sb3_rgr.rgr_ppo.data_parallel import GradientAverager, broadcast_parameters, parameters_agree
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    th.manual_seed(rank)  # different weights on every rank until the broadcast
+    net = th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1))
+    unused = th.nn.Linear(2, 2)  # no gradient on any rank: reduced as zeros
+    module = th.nn.ModuleDict({"net": net, "unused": unused})
+    broadcast_parameters(module)
+    agree_before = parameters_agree(module)
+    net(inputs[rank]).pow(2).mean().backward()
+    GradientAverager(module)()
+    th.save({"grads": [p.grad.clone() for p in module.parameters()], "agree": agree_before,
+             "params": module.state_dict()}, out)
+    dist.destroy_process_group()
+
+
+def test_gradient_average_equals_the_gradient_of_the_union(tmp_path):
+    world, inputs = 2, th.randn(2, 6, 3)
+    outs = [str(tmp_path / f"rank{r}.pt") for r in range(world)]
+    port = _free_port()
+    procs = [mp.get_context("spawn").Process(target=_average_rank, args=(r, world, port, inputs, outs[r]))
+             for r in range(world)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    got = [th.load(o) for o in outs]
+    assert all(g["agree"] for g in got)
+    module = th.nn.ModuleDict({"net": th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1)),
+                               "unused": th.nn.Linear(2, 2)})
+    module.load_state_dict(got[0]["params"])
+    module["net"](inputs.reshape(12, 3)).pow(2).mean().backward()  # equal shares: the mean of the two means
+    want = [p.grad if p.grad is not None else th.zeros_like(p) for p in module.parameters()]
+    for rank in range(world):
+        for g, w in zip(got[rank]["grads"], want, strict=True):
+            assert th.allclose(g, w, atol=1e-6)
+    for a, b in zip(got[0]["grads"], got[1]["grads"], strict=True):
+        assert th.equal(a, b)  # bitwise: the ranks then take the same optimizer step
+
+
+def test_two_workers_train_resume_and_stay_identical(tmp_path):
+    import shutil
+
+    run = tmp_path / "dp"
+    common = [*TINY, "--workers", "2", "--run-dir", str(run), "--checkpoint-every", "1", "--no-progress",
+              "--total-timesteps", "128"]
+    first = train(*common)
+    assert first.returncode == 0, first.stderr
+    # Every stage ends with a check that the ranks' weights agree bitwise; reaching the model means they did.
+    assert trainer_state(run / "model.zip")["steps"] == 128
+    assert model_data(run / "model.zip")["data"]["n_envs"] == 2 * 5  # rank 0's share: 2 of TINY's 4 games
+    assert json.loads((run / "config.json").read_text())["args"]["workers"] == 2
+    rows = (run / "progress.csv").read_text().splitlines()
+    column = rows[0].split(",").index("env_steps")
+    assert [int(r.split(",")[column]) for r in rows[1:]] == [32, 64, 96, 128]  # both ranks' games counted
+    # As if killed after the second update: only its checkpoint is left.
+    for path in sorted((run / "checkpoints").glob("*.zip"))[1:]:
+        path.unlink()
+    shutil.rmtree(run / "stages")
+    (run / "model.zip").unlink()
+    resumed = train(*common, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed 5v2 from" in resumed.stdout + resumed.stderr
+    assert trainer_state(run / "model.zip")["steps"] == 128
+    assert trainer_state(run / "model.zip")["updates"] == 4
+
+
+def _fail(*_args) -> None:
+    raise RuntimeError("rank 1 broke before joining the group")
+
+
+FAILING_RUN = """
+import sys
+from pathlib import Path
+from rgr_cli.parsing import parse_train
+from rgr_cli.parallel import data_parallel
+from tests.test_data_parallel import _fail
+args = parse_train(["--workers", "2"]).args
+with data_parallel(args, Path(sys.argv[1]), "x", None, target=_fail):
+    import time
+    time.sleep(60)  # rank 0 would wait here (or in the group's rendezvous) without the watchdog
+"""
+
+
+def test_a_worker_that_fails_before_joining_ends_rank_0(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", FAILING_RUN, str(tmp_path)], capture_output=True, text=True,
+                            timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert result.returncode == 1
+    assert "sb3-rgr-rank1 exited with status 1" in result.stderr
+    assert time.monotonic() - start < 50
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["--workers", "0"], "--workers must be >= 1"),
+    (["--workers", "3", "--n-envs", "32"], "multiple of --workers"),
+    (["--workers", "2", "--device", "cuda"], "CPU"),
+])
+def test_bad_worker_options_are_refused(argv, reason):
+    with pytest.raises(CLIError, match=reason):
+        parse_train(argv)
