@@ -30,12 +30,14 @@ from rgr_cli.config import TrainArgs  # noqa: E402
 from rgr_cli.machine import describe  # noqa: E402
 
 CONFIGS = {
-    "cpf-rgr": ["--method", "cpf-rgr"],
+    "cpf-rgr": ["--method", "cpf-rgr", "--workers", "1"],
     "cpf-rgr (paper form: no locality)": ["--method", "cpf-rgr", "--nearest-allies", "None", "--nearest-opponents",
-                                          "None"],
-    "transfer": ["--method", "transfer"],
-    "mlp": ["--method", "mlp"],
+                                          "None", "--workers", "1"],
+    "cpf-rgr, 2 workers": ["--method", "cpf-rgr", "--workers", "2"],
+    "transfer": ["--method", "transfer", "--workers", "1"],
+    "mlp": ["--method", "mlp", "--workers", "1"],
 }
+"""One worker unless named: issue 19's loop targets are one core's; "2 workers" is data-parallel PPO on both."""
 # Issue 19's figures of the code before it (median env steps/s, one core beside another job, train.py's defaults).
 BEFORE = {("5v2", "cpf-rgr"): 684, ("5v2", "mlp"): 2413, ("20v6", "cpf-rgr"): 93, ("20v6", "mlp"): 827}
 

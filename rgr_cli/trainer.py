@@ -241,10 +241,10 @@ class Trainer:
             self.state = dataclasses.replace(self.state, stage=s, stage_start=self.state.steps, stage_updates=0,
                                              stage_done=False)
         if self.world > 1:
-            from sb3_rgr.rgr_ppo.data_parallel import GradientAverager, broadcast_parameters
+            from sb3_rgr.rgr_ppo.data_parallel import broadcast_parameters, gradient_averager
 
             broadcast_parameters(model.policy)
-            model.gradient_reducer = GradientAverager(model.policy)
+            model.gradient_reducer = gradient_averager(model.policy)
         self.model = model
         model.set_logger(logger)
         start, n_agents, world = self.state.stage_start, scenario.n_agents, self.world
@@ -312,6 +312,8 @@ class Trainer:
 
             if not parameters_agree(model.policy):
                 raise RuntimeError(f"the data-parallel ranks' weights differ at the end of {label}")
+            model.gradient_reducer.close()
+            model.gradient_reducer = None
         if self.rank == 0:
             stage_file = self._stage_path(s)
             stage_file.parent.mkdir(parents=True, exist_ok=True)

@@ -22,28 +22,38 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str) -> None:
-    from sb3_rgr.rgr_ppo.data_parallel import GradientAverager, broadcast_parameters, parameters_agree
+def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str, kind: str) -> None:
+    from sb3_rgr.rgr_ppo.data_parallel import (
+        GradientAverager,
+        SharedMemoryAverager,
+        broadcast_parameters,
+        parameters_agree,
+    )
 
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     th.manual_seed(rank)  # different weights on every rank until the broadcast
-    net = th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1))
-    unused = th.nn.Linear(2, 2)  # no gradient on any rank: reduced as zeros
-    module = th.nn.ModuleDict({"net": net, "unused": unused})
+    module = th.nn.ModuleDict({"net": th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1)),
+                               "unused": th.nn.Linear(2, 2)})  # no gradient on any rank: reduced as zeros
     broadcast_parameters(module)
     agree_before = parameters_agree(module)
-    net(inputs[rank]).pow(2).mean().backward()
-    GradientAverager(module)()
-    th.save({"grads": [p.grad.clone() for p in module.parameters()], "agree": agree_before,
-             "params": module.state_dict()}, out)
+    averager = (GradientAverager if kind == "gloo" else SharedMemoryAverager)(module)
+    grads = []
+    for call in range(3):  # successive calls reuse the block: its flags must keep the ranks in step
+        module.zero_grad(set_to_none=True)
+        module["net"](inputs[call, rank]).pow(2).mean().backward()
+        averager()
+        grads.append([p.grad.clone() for p in module.parameters()])
+    averager.close()
+    th.save({"grads": grads, "agree": agree_before, "params": module.state_dict()}, out)
     dist.destroy_process_group()
 
 
-def test_gradient_average_equals_the_gradient_of_the_union(tmp_path):
-    world, inputs = 2, th.randn(2, 6, 3)
+@pytest.mark.parametrize("kind", ["gloo", "shared"])
+def test_gradient_average_equals_the_gradient_of_the_union(tmp_path, kind):
+    world, inputs = 2, th.randn(3, 2, 6, 3)
     outs = [str(tmp_path / f"rank{r}.pt") for r in range(world)]
     port = _free_port()
-    procs = [mp.get_context("spawn").Process(target=_average_rank, args=(r, world, port, inputs, outs[r]))
+    procs = [mp.get_context("spawn").Process(target=_average_rank, args=(r, world, port, inputs, outs[r], kind))
              for r in range(world)]
     for p in procs:
         p.start()
@@ -52,16 +62,17 @@ def test_gradient_average_equals_the_gradient_of_the_union(tmp_path):
         assert p.exitcode == 0
     got = [th.load(o) for o in outs]
     assert all(g["agree"] for g in got)
-    module = th.nn.ModuleDict({"net": th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1)),
-                               "unused": th.nn.Linear(2, 2)})
-    module.load_state_dict(got[0]["params"])
-    module["net"](inputs.reshape(12, 3)).pow(2).mean().backward()  # equal shares: the mean of the two means
-    want = [p.grad if p.grad is not None else th.zeros_like(p) for p in module.parameters()]
-    for rank in range(world):
-        for g, w in zip(got[rank]["grads"], want, strict=True):
-            assert th.allclose(g, w, atol=1e-6)
-    for a, b in zip(got[0]["grads"], got[1]["grads"], strict=True):
-        assert th.equal(a, b)  # bitwise: the ranks then take the same optimizer step
+    for call in range(3):
+        module = th.nn.ModuleDict({"net": th.nn.Sequential(th.nn.Linear(3, 4), th.nn.Tanh(), th.nn.Linear(4, 1)),
+                                   "unused": th.nn.Linear(2, 2)})
+        module.load_state_dict(got[0]["params"])
+        module["net"](inputs[call].reshape(12, 3)).pow(2).mean().backward()  # equal shares: the mean of the means
+        want = [p.grad if p.grad is not None else th.zeros_like(p) for p in module.parameters()]
+        for rank in range(world):
+            for g, w in zip(got[rank]["grads"][call], want, strict=True):
+                assert th.allclose(g, w, atol=1e-6)
+        for a, b in zip(got[0]["grads"][call], got[1]["grads"][call], strict=True):
+            assert th.equal(a, b)  # bitwise: the ranks then take the same optimizer step
 
 
 def test_two_workers_train_resume_and_stay_identical(tmp_path):

@@ -17,6 +17,12 @@ minibatch, and SB3's episode statistics of a rank see its own games only.
 
 from __future__ import annotations
 
+import os
+import platform
+import uuid
+from multiprocessing import shared_memory
+
+import numpy as np
 import torch as th
 import torch.distributed as dist
 from torch import nn
@@ -38,26 +44,98 @@ class GradientAverager:
         self.world = dist.get_world_size(group)
         self.flat = th.zeros(sum(p.numel() for p in self.params), dtype=th.float32)
 
-    def __call__(self) -> None:
+    def _gather(self, flat: th.Tensor) -> None:
         offset = 0
         for p in self.params:
             n = p.numel()
             if p.grad is None:
-                self.flat[offset : offset + n].zero_()
+                flat[offset : offset + n].zero_()
             else:
-                self.flat[offset : offset + n].copy_(p.grad.reshape(-1))
+                flat[offset : offset + n].copy_(p.grad.reshape(-1))
             offset += n
-        dist.all_reduce(self.flat, op=dist.ReduceOp.SUM, group=self.group)
-        self.flat.div_(self.world)
+
+    def _scatter(self, flat: th.Tensor) -> None:
         offset = 0
         for p in self.params:
             n = p.numel()
-            chunk = self.flat[offset : offset + n].view_as(p)
+            chunk = flat[offset : offset + n].view_as(p)
             if p.grad is None:
                 p.grad = chunk.clone()
             else:
                 p.grad.copy_(chunk)
             offset += n
+
+    def __call__(self) -> None:
+        self._gather(self.flat)
+        dist.all_reduce(self.flat, op=dist.ReduceOp.SUM, group=self.group)
+        self.flat.div_(self.world)
+        self._scatter(self.flat)
+
+    def close(self) -> None:
+        """Release what the averager holds (nothing for gloo)."""
+
+
+class SharedMemoryAverager(GradientAverager):
+    """The same average for ranks on one x86-64 machine, through one shared-memory block instead of gloo.
+
+    gloo's all-reduce of a small policy's gradients (~73k floats) costs ~2 ms and makes the ranks wait on each other
+    at every minibatch; here every rank writes its gradient to its own row of the block, raises its flag, spins
+    (yielding the core) until every rank's flag is up, and sums the rows in rank order, so every rank gets the same
+    bits. A second flag per call says a rank has read the block; the next write waits for it. x86-64 keeps stores
+    in order, which is what makes a raised flag imply the row is written; elsewhere use :class:`GradientAverager`.
+    The group (gloo) is used once, to share the block's name.
+
+    :param module: the policy
+    :param group: the process group of the ranks, all on this machine
+    """
+
+    def __init__(self, module: nn.Module, group: dist.ProcessGroup | None = None):
+        super().__init__(module, group)
+        self.rank = dist.get_rank(group)
+        n = len(self.flat)
+        name = [f"sb3rgr_{os.getpid()}_{uuid.uuid4().hex[:12]}" if self.rank == 0 else None]
+        size = self.world * n * 4 + self.world * 8
+        if self.rank == 0:
+            self.memory = shared_memory.SharedMemory(name=name[0], create=True, size=size)
+        dist.broadcast_object_list(name, src=0, group=group)
+        if self.rank != 0:
+            self.memory = shared_memory.SharedMemory(name=name[0])
+        self.rows = th.from_numpy(np.ndarray((self.world, n), dtype=np.float32, buffer=self.memory.buf))
+        self.flags = np.ndarray((self.world,), dtype=np.int64, buffer=self.memory.buf, offset=self.world * n * 4)
+        self.flags[self.rank] = 0
+        self.calls = 0
+        dist.barrier(group=group)
+        if self.rank == 0:
+            self.memory.unlink()  # the name goes; the mapping lives until every rank closes it
+
+    def _wait(self, target: int) -> None:
+        while (self.flags < target).any():
+            os.sched_yield()
+
+    def __call__(self) -> None:
+        k = self.calls
+        self.calls += 1
+        self._wait(2 * k)  # every rank has read the previous call's rows
+        self._gather(self.rows[self.rank])
+        self.flags[self.rank] = 2 * k + 1
+        self._wait(2 * k + 1)
+        total = self.rows[0].clone()
+        for r in range(1, self.world):
+            total.add_(self.rows[r])
+        self.flags[self.rank] = 2 * k + 2
+        total.div_(self.world)
+        self._scatter(total)
+
+    def close(self) -> None:
+        self.rows = self.flags = None
+        self.memory.close()
+
+
+def gradient_averager(module: nn.Module, group: dist.ProcessGroup | None = None) -> GradientAverager:
+    """The fastest averager for the group: shared memory on x86-64 (every rank on this machine), else gloo."""
+    if platform.machine().lower() in ("x86_64", "amd64"):
+        return SharedMemoryAverager(module, group)
+    return GradientAverager(module, group)
 
 
 def broadcast_parameters(module: nn.Module, src: int = 0, group: dist.ProcessGroup | None = None) -> None:
