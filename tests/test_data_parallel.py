@@ -140,3 +140,10 @@ def test_a_worker_that_fails_before_joining_ends_rank_0(tmp_path):
 def test_bad_worker_options_are_refused(argv, reason):
     with pytest.raises(CLIError, match=reason):
         parse_train(argv)
+
+
+def test_sweep_trials_train_in_one_process_unless_told():
+    from rgr_cli.sweep.config import SweepArgs, _trial_defaults
+
+    assert _trial_defaults(SweepArgs(), [])[:2] == ["--workers", "1"]
+    assert "--workers" not in _trial_defaults(SweepArgs(), ["--workers", "2"])

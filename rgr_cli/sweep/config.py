@@ -206,10 +206,13 @@ def _scenario_labels(args: SweepArgs) -> list[str]:
 
 
 def _trial_defaults(args: SweepArgs, train_argv: list[str]) -> list[str]:
-    """Options the sweep adds unless the train.py options set them: threads from the reserved CPUs, the device
-    from the reserved GPUs, no progress bar (trials log to files)."""
+    """Options the sweep adds unless the train.py options set them: one training process (Ray reserves the trial's
+    CPUs; train.py's --workers would spawn more), threads from the reserved CPUs, the device from the reserved GPUs,
+    no progress bar (trials log to files)."""
     given = {_flag_of(o) for o in train_argv}
     extra = []
+    if "--workers" not in given:
+        extra += ["--workers", "1"]
     if "--torch-threads" not in given:
         extra += ["--torch-threads", str(max(1, int(args.cpus_per_trial)))]
     if "--device" not in given:
