@@ -65,6 +65,12 @@ class Scenario:
         return scenario
 
 
+def rank_scenario(args: TrainArgs, stage: Scenario, rank: int) -> Scenario:
+    """The scenario data-parallel rank ``rank`` plays in a stage of ``stage``: its --rank-scenarios entry, else the
+    stage's own."""
+    return parse_scenarios(args.rank_scenarios)[rank] if args.rank_scenarios else stage
+
+
 def parse_scenarios(text: str) -> list[Scenario]:
     """``"5v2,7v3"`` -> ``[Scenario(5, 2), Scenario(7, 3)]``; an empty string gives an empty list."""
     return [Scenario.parse(part) for part in text.split(",") if part.strip()]
@@ -231,6 +237,10 @@ class TrainArgs:
     workers: int = 1
     """Training processes (data-parallel PPO, one per core; CPU only): each plays --n-envs / workers of the games
     and trains on its share of every minibatch, the gradients averaged between them; the same PPO update sizes."""
+    rank_scenarios: str = ""
+    """Mixed-size training: one scenario per --workers process, comma-separated (e.g. 5v2,20v6), the first being the
+    run's own (single-stage runs): every update averages the gradients of games of every size; logs, the rolling
+    success rate and the final evaluation are the first scenario's."""
     progress: bool = True
     """Show a live progress bar (a line per checkpoint instead when stderr is not a terminal)."""
 
@@ -281,6 +291,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
     "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps", "init_from", "start_stage",
+    "workers", "rank_scenarios",
 )
 
 
@@ -377,6 +388,14 @@ def validate_train(args: TrainArgs) -> None:
         _require(args.n_envs % args.workers == 0,
                  f"--n-envs ({args.n_envs}) must be a multiple of --workers ({args.workers}): each plays a share")
         _require(args.device != "cuda", "--workers > 1 runs on the CPU (gloo); drop --device cuda")
+    if args.rank_scenarios:
+        mix = parse_scenarios(args.rank_scenarios)
+        _require(len(mix) == args.workers,
+                 f"--rank-scenarios gives {len(mix)} scenarios for --workers {args.workers}: one per worker")
+        _require(len(stages) == 1, "--rank-scenarios mixes team sizes in a single-stage run (one --agents / "
+                                   "--opponents, or --init-from a finished stage)")
+        _require(mix[0] == stages[0], f"--rank-scenarios: the first scenario is the run's own ({stages[0]}), "
+                                      f"got {mix[0]}")
     _require(args.hidden_dim % args.n_heads == 0,
              f"--hidden-dim ({args.hidden_dim}) must be a multiple of --n-heads ({args.n_heads})")
     if args.stage_steps:  # it takes precedence over both other budgets

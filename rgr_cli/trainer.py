@@ -29,6 +29,7 @@ from .config import (
     init_model_path,
     learning_rate_at,
     parse_stage_steps,
+    rank_scenario,
     reward_of,
     shaping_gamma_of,
     stages_of,
@@ -89,6 +90,18 @@ class _StepCallback(BaseCallback):
         check_step(self.locals["new_obs"], np.asarray(self.locals["rewards"]), self.where())
         self.progress.advance(self.n_games)
         return True
+
+
+def _load_other_size(path: Path, model):
+    """``model`` (built for another team size than the checkpoint ``path``) with its weights and optimizer state."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from sb3_rgr import load_into
+
+    load_into(model, path)
+    _, params, _ = load_from_zip_file(path, device=model.device)
+    model.policy.optimizer.load_state_dict(params["policy.optimizer"])
+    return model
 
 
 def _agreed(flag: bool) -> bool:
@@ -212,22 +225,25 @@ class Trainer:
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0) + 7919 * self.rank
-        # Each data-parallel rank plays its share of the games and builds its minibatches from them.
+        # Each data-parallel rank plays its share of the games (of its own size with --rank-scenarios) and builds its
+        # minibatches from them.
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
-        env = make_env(args.task, scenario, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
+        mine = rank_scenario(args, scenario, self.rank)
+        env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
                        gamma=shaping_gamma_of(args), clock=args.clock)
         if resuming:
             from sb3_rgr import RGRPPO
 
             path = self.resume_from[0]
             try:
-                model = RGRPPO.load(path, env=env, device=self.device)
+                model = RGRPPO.load(path, env=env, device=self.device) if mine == scenario else \
+                    _load_other_size(path, build_model(local, env, mine, seed, self.device))
             except Exception as exc:  # whatever SB3 / torch raise on a bad archive, name the file
                 raise CheckpointError(path, f"RGRPPO.load failed: {type(exc).__name__}: {exc}") from exc
             model.set_random_seed(seed)
             self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
         else:
-            model = build_model(local, env, scenario, seed, self.device)
+            model = build_model(local, env, mine, seed, self.device)
             # The other ranks take rank 0's weights below (the stage files are rank 0's to write).
             source = self._stage_path(s - 1) if s > 0 else init_model_path(args)
             if source is not None and self.rank == 0:
@@ -247,7 +263,7 @@ class Trainer:
             model.gradient_reducer = gradient_averager(model.policy)
         self.model = model
         model.set_logger(logger)
-        start, n_agents, world = self.state.stage_start, scenario.n_agents, self.world
+        start, n_agents, world = self.state.stage_start, mine.n_agents, self.world
         # SB3 counts this rank's agent rows; the logs count environment steps (all ranks') from the start of the run.
         base_steps, base_rows = self.state.steps, model.num_timesteps
         logger.to_env_steps = lambda rows: base_steps + (rows - base_rows) // n_agents * world

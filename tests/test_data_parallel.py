@@ -132,7 +132,29 @@ def test_a_worker_that_fails_before_joining_ends_rank_0(tmp_path):
     assert time.monotonic() - start < 50
 
 
+def test_rank_scenarios_mix_team_sizes_and_resume(tmp_path):
+    import shutil
+
+    run = tmp_path / "mix"
+    common = [*TINY, "--agents", "2", "--opponents", "1", "--workers", "2", "--rank-scenarios", "2v1,4v2",
+              "--run-dir", str(run), "--checkpoint-every", "1", "--no-progress", "--total-timesteps", "96"]
+    first = train(*common)
+    assert first.returncode == 0, first.stderr
+    assert model_data(run / "model.zip")["data"]["n_envs"] == 2 * 2  # rank 0: 2 games of 2v1
+    for path in sorted((run / "checkpoints").glob("*.zip"))[1:]:
+        path.unlink()
+    shutil.rmtree(run / "stages")
+    (run / "model.zip").unlink()
+    # Rank 1 rebuilds its 4v2 model from rank 0's 2v1 checkpoint, optimizer state included; the weights must agree.
+    resumed = train(*common, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert trainer_state(run / "model.zip")["updates"] == 3
+
+
 @pytest.mark.parametrize("argv, reason", [
+    (["--workers", "2", "--rank-scenarios", "5v2"], "one per worker"),
+    (["--workers", "2", "--rank-scenarios", "3v1,5v2"], "the first scenario is the run's own"),
+    (["--workers", "2", "--rank-scenarios", "5v2,10v4", "--curriculum", "5v2,10v4"], "single-stage"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--workers", "3", "--n-envs", "32"], "multiple of --workers"),
     (["--workers", "2", "--device", "cuda"], "CPU"),
