@@ -23,10 +23,12 @@ def _free_port() -> int:
 
 
 def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str, kind: str) -> None:
+    from sb3_rgr.rgr_ppo import data_parallel
     from sb3_rgr.rgr_ppo.data_parallel import (
         GradientAverager,
         SharedMemoryAverager,
         broadcast_parameters,
+        gradient_averager,
         parameters_agree,
     )
 
@@ -36,7 +38,16 @@ def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str,
                                "unused": th.nn.Linear(2, 2)})  # no gradient on any rank: reduced as zeros
     broadcast_parameters(module)
     agree_before = parameters_agree(module)
-    averager = (GradientAverager if kind == "gloo" else SharedMemoryAverager)(module)
+    if kind == "fallback":  # rank 0 cannot create the block: every rank must take gloo, none may hang
+        if rank == 0:
+            def refuse(*args, **kwargs):
+                raise OSError("no /dev/shm here")
+
+            data_parallel.shared_memory.SharedMemory = refuse
+        averager = gradient_averager(module)
+        assert type(averager) is GradientAverager
+    else:
+        averager = (GradientAverager if kind == "gloo" else SharedMemoryAverager)(module)
     grads = []
     for call in range(3):  # successive calls reuse the block: its flags must keep the ranks in step
         module.zero_grad(set_to_none=True)
@@ -48,7 +59,7 @@ def _average_rank(rank: int, world: int, port: int, inputs: th.Tensor, out: str,
     dist.destroy_process_group()
 
 
-@pytest.mark.parametrize("kind", ["gloo", "shared"])
+@pytest.mark.parametrize("kind", ["gloo", "shared", "fallback"])
 def test_gradient_average_equals_the_gradient_of_the_union(tmp_path, kind):
     world, inputs = 2, th.randn(3, 2, 6, 3)
     outs = [str(tmp_path / f"rank{r}.pt") for r in range(world)]

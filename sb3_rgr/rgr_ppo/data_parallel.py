@@ -75,6 +75,10 @@ class GradientAverager:
         """Release what the averager holds (nothing for gloo)."""
 
 
+class SharedMemoryUnavailable(RuntimeError):
+    """Raised on every rank alike when rank 0 cannot create the block (:func:`gradient_averager` then uses gloo)."""
+
+
 class SharedMemoryAverager(GradientAverager):
     """The same average for ranks on one x86-64 machine, through one shared-memory block instead of gloo.
 
@@ -93,11 +97,18 @@ class SharedMemoryAverager(GradientAverager):
         super().__init__(module, group)
         self.rank = dist.get_rank(group)
         n = len(self.flat)
-        name = [f"sb3rgr_{os.getpid()}_{uuid.uuid4().hex[:12]}" if self.rank == 0 else None]
+        name: list[str | None] = [None]
         size = self.world * n * 4 + self.world * 8
         if self.rank == 0:
-            self.memory = shared_memory.SharedMemory(name=name[0], create=True, size=size)
+            try:
+                self.memory = shared_memory.SharedMemory(name=f"sb3rgr_{os.getpid()}_{uuid.uuid4().hex[:12]}",
+                                                         create=True, size=size)
+                name[0] = self.memory.name
+            except OSError:  # no /dev/shm, or it is full: every rank hears it below
+                pass
         dist.broadcast_object_list(name, src=0, group=group)
+        if name[0] is None:
+            raise SharedMemoryUnavailable("rank 0 could not create the shared-memory block")
         if self.rank != 0:
             self.memory = shared_memory.SharedMemory(name=name[0])
         self.rows = th.from_numpy(np.ndarray((self.world, n), dtype=np.float32, buffer=self.memory.buf))
@@ -134,7 +145,10 @@ class SharedMemoryAverager(GradientAverager):
 def gradient_averager(module: nn.Module, group: dist.ProcessGroup | None = None) -> GradientAverager:
     """The fastest averager for the group: shared memory on x86-64 (every rank on this machine), else gloo."""
     if platform.machine().lower() in ("x86_64", "amd64"):
-        return SharedMemoryAverager(module, group)
+        try:
+            return SharedMemoryAverager(module, group)
+        except SharedMemoryUnavailable:
+            pass
     return GradientAverager(module, group)
 
 
