@@ -109,7 +109,7 @@ def _agreed(flag: bool) -> bool:
     import torch as th
     import torch.distributed as dist
 
-    value = th.tensor([float(flag)])
+    value = th.tensor([float(flag)], device="cpu")
     dist.broadcast(value, src=0)
     return bool(value.item())
 

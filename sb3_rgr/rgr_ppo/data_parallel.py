@@ -42,7 +42,8 @@ class GradientAverager:
         self.params = [p for p in module.parameters() if p.requires_grad]
         self.group = group
         self.world = dist.get_world_size(group)
-        self.flat = th.zeros(sum(p.numel() for p in self.params), dtype=th.float32)
+        # gloo and the shared block are CPU-side (data-parallel training runs on the CPU)
+        self.flat = th.zeros(sum(p.numel() for p in self.params), dtype=th.float32, device="cpu")
 
     def _gather(self, flat: th.Tensor) -> None:
         offset = 0
@@ -163,7 +164,7 @@ def parameters_agree(module: nn.Module, group: dist.ProcessGroup | None = None) 
     """Whether every rank holds bitwise the same parameters (a checksum compared over the ranks)."""
     with th.no_grad():
         flat = th.cat([p.detach().reshape(-1).double() for p in module.parameters()])
-        mine = th.stack([flat.sum(), (flat * th.arange(1, len(flat) + 1, dtype=th.float64)).sum()])
+        mine = th.stack([flat.sum(), (flat * th.arange(1, len(flat) + 1, dtype=th.float64, device=flat.device)).sum()])
         low, high = mine.clone(), mine.clone()
         dist.all_reduce(low, op=dist.ReduceOp.MIN, group=group)
         dist.all_reduce(high, op=dist.ReduceOp.MAX, group=group)
