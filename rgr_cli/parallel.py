@@ -17,7 +17,6 @@ import shutil
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -34,18 +33,20 @@ def _join_group(rank: int, world: int, rendezvous: str) -> None:
     dist.init_process_group("gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world, timeout=TIMEOUT)
 
 
-def _watch(failed: Callable[[], str | None]) -> None:
-    """End this process (exit status 1) as soon as ``failed()`` returns a reason; checked twice a second."""
+def _watch(failed: Callable[[], str | None]) -> threading.Event:
+    """End this process (exit status 1) as soon as ``failed()`` returns a reason; checked twice a second until the
+    returned event is set."""
+    stop = threading.Event()
 
     def loop() -> None:
-        while True:
+        while not stop.wait(0.5):
             reason = failed()
             if reason is not None:
                 print(f"error: {reason}", file=sys.stderr, flush=True)
                 os._exit(1)
-            time.sleep(0.5)
 
     threading.Thread(target=loop, name="sb3-rgr-watchdog", daemon=True).start()
+    return stop
 
 
 def _worker(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[Path, dict[str, Any]] | None, rank: int,
@@ -97,11 +98,13 @@ def data_parallel(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[
                     return f"data-parallel {worker.name} exited with status {worker.exitcode}"
             return None
 
-        _watch(failed)
+        watchdog = _watch(failed)
         _join_group(0, args.workers, rendezvous)
         try:
             yield
         finally:
+            # From here a rank that ends (or is ended below) is no news: rank 0 reports its own outcome.
+            watchdog.set()
             dist.destroy_process_group()
         for worker in workers:
             worker.join(timeout=60)

@@ -197,8 +197,7 @@ class Trainer:
                 if not stage_file.is_file():
                     stage_file.parent.mkdir(parents=True, exist_ok=True)
                     atomic_write_bytes(stage_file, self.resume_from[0].read_bytes())
-            first = self.state.stage + (1 if self.state.stage_done else 0)
-            for s in range(first, len(self.stages)):
+            for s in self._remaining_stages():
                 self._run_stage(s, logger)
             final = self.run_dir / runs.MODEL
             atomic_write_bytes(final, self._stage_path(len(self.stages) - 1).read_bytes())
@@ -214,10 +213,12 @@ class Trainer:
         """Rank > 0: the same stages and updates as rank 0, on its own games, writing nothing."""
         from stable_baselines3.common.logger import Logger
 
-        first = self.state.stage + (1 if self.state.stage_done else 0)
-        for s in range(first, len(self.stages)):
+        for s in self._remaining_stages():
             self._run_stage(s, Logger(folder=None, output_formats=[]))
         return self.run_dir / runs.MODEL
+
+    def _remaining_stages(self) -> range:
+        return range(self.state.stage + (1 if self.state.stage_done else 0), len(self.stages))
 
     def _run_stage(self, s: int, logger: RunLogger) -> None:
         args, scenario, budget = self.args, self.stages[s], self.budgets[s]

@@ -86,9 +86,17 @@ def test_gradient_average_equals_the_gradient_of_the_union(tmp_path, kind):
             assert th.equal(a, b)  # bitwise: the ranks then take the same optimizer step
 
 
-def test_two_workers_train_resume_and_stay_identical(tmp_path):
+def _as_if_killed_after_the_first_kept_checkpoint(run: Path) -> None:
+    """Leave only the oldest checkpoint a finished run kept, as if the run had been killed right after writing it."""
     import shutil
 
+    for path in sorted((run / "checkpoints").glob("*.zip"))[1:]:
+        path.unlink()
+    shutil.rmtree(run / "stages")
+    (run / "model.zip").unlink()
+
+
+def test_two_workers_train_resume_and_stay_identical(tmp_path):
     run = tmp_path / "dp"
     common = [*TINY, "--workers", "2", "--run-dir", str(run), "--checkpoint-every", "1", "--no-progress",
               "--total-timesteps", "128"]
@@ -101,11 +109,7 @@ def test_two_workers_train_resume_and_stay_identical(tmp_path):
     rows = (run / "progress.csv").read_text().splitlines()
     column = rows[0].split(",").index("env_steps")
     assert [int(r.split(",")[column]) for r in rows[1:]] == [32, 64, 96, 128]  # both ranks' games counted
-    # As if killed after the second update: only its checkpoint is left.
-    for path in sorted((run / "checkpoints").glob("*.zip"))[1:]:
-        path.unlink()
-    shutil.rmtree(run / "stages")
-    (run / "model.zip").unlink()
+    _as_if_killed_after_the_first_kept_checkpoint(run)
     resumed = train(*common, "--resume")
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed 5v2 from" in resumed.stdout + resumed.stderr
@@ -144,18 +148,13 @@ def test_a_worker_that_fails_before_joining_ends_rank_0(tmp_path):
 
 
 def test_rank_scenarios_mix_team_sizes_and_resume(tmp_path):
-    import shutil
-
     run = tmp_path / "mix"
     common = [*TINY, "--agents", "2", "--opponents", "1", "--workers", "2", "--rank-scenarios", "2v1,4v2",
               "--run-dir", str(run), "--checkpoint-every", "1", "--no-progress", "--total-timesteps", "96"]
     first = train(*common)
     assert first.returncode == 0, first.stderr
     assert model_data(run / "model.zip")["data"]["n_envs"] == 2 * 2  # rank 0: 2 games of 2v1
-    for path in sorted((run / "checkpoints").glob("*.zip"))[1:]:
-        path.unlink()
-    shutil.rmtree(run / "stages")
-    (run / "model.zip").unlink()
+    _as_if_killed_after_the_first_kept_checkpoint(run)
     # Rank 1 rebuilds its 4v2 model from rank 0's 2v1 checkpoint, optimizer state included; the weights must agree.
     resumed = train(*common, "--resume")
     assert resumed.returncode == 0, resumed.stderr

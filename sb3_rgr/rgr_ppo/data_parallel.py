@@ -131,12 +131,12 @@ class SharedMemoryAverager(GradientAverager):
         self._gather(self.rows[self.rank])
         self.flags[self.rank] = 2 * k + 1
         self._wait(2 * k + 1)
-        total = self.rows[0].clone()
+        self.flat.copy_(self.rows[0])
         for r in range(1, self.world):
-            total.add_(self.rows[r])
+            self.flat.add_(self.rows[r])
         self.flags[self.rank] = 2 * k + 2
-        total.div_(self.world)
-        self._scatter(total)
+        self.flat.div_(self.world)
+        self._scatter(self.flat)
 
     def close(self) -> None:
         self.rows = self.flags = None
@@ -161,11 +161,11 @@ def broadcast_parameters(module: nn.Module, src: int = 0, group: dist.ProcessGro
 
 
 def parameters_agree(module: nn.Module, group: dist.ProcessGroup | None = None) -> bool:
-    """Whether every rank holds bitwise the same parameters (a checksum compared over the ranks)."""
+    """Whether every rank holds bitwise the same parameters (their elementwise minimum and maximum over the ranks
+    are equal)."""
     with th.no_grad():
-        flat = th.cat([p.detach().reshape(-1).double() for p in module.parameters()])
-        mine = th.stack([flat.sum(), (flat * th.arange(1, len(flat) + 1, dtype=th.float64, device=flat.device)).sum()])
-        low, high = mine.clone(), mine.clone()
+        low = th.cat([p.detach().reshape(-1) for p in module.parameters()]).cpu()
+        high = low.clone()
         dist.all_reduce(low, op=dist.ReduceOp.MIN, group=group)
         dist.all_reduce(high, op=dist.ReduceOp.MAX, group=group)
         return bool(th.equal(low, high))
