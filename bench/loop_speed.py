@@ -31,8 +31,10 @@ from rgr_cli.machine import describe  # noqa: E402
 
 CONFIGS = {
     "cpf-rgr": ["--method", "cpf-rgr", "--workers", "1"],
-    "cpf-rgr (paper form: no locality)": ["--method", "cpf-rgr", "--nearest-allies", "None", "--nearest-opponents",
-                                          "None", "--workers", "1"],
+    "cpf-rgr (paper form: no locality, LSTM)": ["--method", "cpf-rgr", "--nearest-allies", "None",
+                                                "--nearest-opponents", "None", "--opponent-summary", "lstm",
+                                                "--workers", "1"],
+    "cpf-rgr (paper's LSTM)": ["--method", "cpf-rgr", "--opponent-summary", "lstm", "--workers", "1"],
     "cpf-rgr, 2 workers": ["--method", "cpf-rgr", "--workers", "2"],
     "transfer": ["--method", "transfer", "--workers", "1"],
     "mlp": ["--method", "mlp", "--workers", "1"],

@@ -192,7 +192,8 @@ class TrainArgs:
     3-seed pilots, at 0.6x its compute per update; docs/cli.md)."""
     opponent_summary: Literal["lstm", "mean"] = _TUNED.opponent_summary
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
-    opponents (nearest first), or mean (an ablation: a projected mean over the alive opponents)."""
+    opponents (nearest first; defender-attacker's default) or mean (a projected mean over the kept alive opponents;
+    predator-prey's default, ahead of the LSTM there at 5v2 and on bigger teams on 3 seeds)."""
     relation_residual: bool = _TUNED.relation_residual
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
     LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the
@@ -266,6 +267,7 @@ PAPER_PPO = dict(
     n_hops=3,
     nearest_allies=None,
     nearest_opponents=None,
+    opponent_summary="lstm",
     checkpoint_every=50,
 )
 

@@ -89,7 +89,8 @@ class Settings:
     :param share_extractor: one features extractor for the policy and the value function (CPF-RGR / TRANSFER)
     :param critic: the value function's own extractor: ``"mlp"`` (nearest-first flat rows through one layer),
         ``"graph"`` (the policy's architecture) or ``"transfer"`` (without the opponent graph)
-    :param opponent_summary: ``"lstm"`` (the paper's, over the opponents nearest first) or ``"mean"``
+    :param opponent_summary: ``"lstm"`` (the paper's, over the opponents nearest first) or ``"mean"`` (a projected
+        mean over the kept opponents; predator-prey's tuned value, :data:`TASK_SETTINGS`)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding to its message
     :param nearest_allies: locality: each agent reasons over and hears only this many nearest teammates
         (``None``: every teammate, the paper's form); it also caps the MLP critic's teammate slots
@@ -139,13 +140,16 @@ TUNED = Settings()
 """The tuned settings both tasks share; :func:`tuned` adds each task's own (:data:`TASK_SETTINGS`)."""
 
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
-    "predator-prey": dict(nearest_opponents=2),
+    "predator-prey": dict(nearest_opponents=2, opponent_summary="mean"),
     "defender-attacker": {},
 }
 """The settings where a task's tuned value differs from :data:`TUNED`. Predator-prey keeps its 2 nearest prey: at
 5v2 that changes nothing (bit-for-bit the same training), and the 5v2 policies tested unchanged on 10v4 / 15v5 /
 20v6 won more with 2 than with 3 on every seed measured (docs/plugin.md, "Locality"); defender-attacker needs its
-3 attackers at 2v3."""
+3 attackers at 2v3. Predator-prey summarises its opponents with a mean instead of the LSTM: on 3 of 3 seeds it was
+ahead at 5v2 (97.6 % mean against 95.3) and on 10v4 / 15v5 / 20v6 zero-shot (97.2 / 98.5 / 99.5 against 93.6 / 96.7
+/ 97.9); on defender-attacker the LSTM stays, ahead at 2v3 on 3 of 3 seeds (96.6 against 95.2) with no consistent
+order on bigger teams (README, "The default run")."""
 TASK_SPECIFIC: tuple[str, ...] = tuple(sorted({name for overrides in TASK_SETTINGS.values() for name in overrides}))
 """The names of the settings that depend on the task."""
 

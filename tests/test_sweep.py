@@ -223,7 +223,7 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
     assert [r[0] for r in table_one if r[0]] == ["3v1 (trained)", "4v2 (trained)"]
     assert {r[1] for r in table_one if r[2] == "-"} == {"Greedy (scripted)", "Random"}
     zero_shot = _section(sections, "Zero-shot")
-    assert [r[0] for r in zero_shot] == ["CPF-RGR", "TRANSFER", "MLP", "CPF-RGR, no LSTM", "Greedy (scripted)",
+    assert [r[0] for r in zero_shot] == ["CPF-RGR", "TRANSFER", "MLP", "CPF-RGR, paper LSTM", "Greedy (scripted)",
                                          "Random"]
     assert all(cell and cell != "pending" for r in zero_shot for cell in r), zero_shot
     header = [line for line in sections[next(k for k in sections if k.startswith("One policy"))].splitlines()
@@ -234,7 +234,7 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
     assert all(cell and cell != "pending" for r in table_three for cell in r[1:]), table_three
     ablations = _section(sections, "Ablations")
     assert [r[0] for r in ablations] == ["full CPF-RGR (stage-1 model of the curriculum trials)",
-                                         "no opponent graph (= TRANSFER, stage-1 model)", "no LSTM"]
+                                         "no opponent graph (= TRANSFER, stage-1 model)", "paper LSTM"]
     assert all(r[1] not in ("", "pending") for r in ablations)
     assert len(_section(sections, "Wall time")) == 4
     assert (tmp_path / "RESULTS_predator-prey_curves.png").stat().st_size > 1000
@@ -256,7 +256,7 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
 def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
     from rgr_cli.config import PRESETS, parse_scenarios, parse_stage_steps, train_defaults
     from rgr_cli.sweep.config import load_points, parse_sweep, point_args, save_points
-    from rgr_cli.sweep.study import ABLATIONS, study_points
+    from rgr_cli.sweep.study import ABLATIONS, COMMON_ABLATIONS, study_points
     from rgr_cli.trainer import stage_budgets
 
     args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
@@ -294,8 +294,13 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
             next(c for c in curricula if c.key.startswith(task))))[0]
         assert dict(ABLATIONS)[p.variant] == p.command[:len(dict(ABLATIONS)[p.variant])]
         assert [e.name for e in p.evaluations] == ["zero_shot"]
+        # Every ablation changes the task's default (the summary one swaps the summary the task trains with).
+        flags = dict(ABLATIONS)[p.variant]
+        assert any(getattr(trial, flag[2:].replace("-", "_")) != getattr(train_defaults(task), flag[2:].replace(
+            "-", "_")) for flag in flags[::2])
+    summaries = {"predator-prey": "paper LSTM", "defender-attacker": "mean summary"}
     assert {(p.key.split("__")[0], p.variant, p.seed) for p in ablations} == {
-        (t, v, s) for t in tasks for v, _ in ABLATIONS for s in (0, 1, 2)}
+        (t, v, s) for t in tasks for v in (*COMMON_ABLATIONS, summaries[t]) for s in (0, 1, 2)}
 
     # The trials as built are what a resumed study runs, whatever the presets say by then.
     save_points(tmp_path / "paper", points)

@@ -34,8 +34,11 @@ ABLATIONS = (
     ("no intrinsic reward", ("--beta", "0")),
     ("intrinsic sign +1", ("--intrinsic-sign", "1")),
     ("no prediction loss", ("--pred-coef", "0", "--beta", "0")),
-    ("no LSTM", ("--opponent-summary", "mean")),
+    # The opponent summary the task's default does not use (predator-prey: a mean; defender-attacker: the LSTM).
+    ("paper LSTM", ("--opponent-summary", "lstm")),
+    ("mean summary", ("--opponent-summary", "mean")),
 )
+COMMON_ABLATIONS = ("no intrinsic reward", "intrinsic sign +1", "no prediction loss")
 # Scenarios off the paper's Table I sizes are tested on at most this many episodes (the training scenarios and the
 # Table I sizes get the run's --eval-episodes, 1000 by default): it halves the cost of the widest evaluations.
 OFF_TABLE_EPISODES = 500
@@ -94,17 +97,17 @@ STUDIES: dict[str, tuple[StudyTask, ...]] = {
     # The targets are issue 20's ("What it must show").
     "paper": (
         StudyTask("predator-prey", table_one=("5v2", "10v4", "15v5", "20v6"), unseen=("6v2", "7v3", "25v8"),
-                  preset="cpu-predator-prey", zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
+                  preset="cpu-predator-prey", ablations=(*COMMON_ABLATIONS, "paper LSTM"), zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
                   final_targets=(("5v2", 96.0), ("10v4", 97.0), ("15v5", 99.0), ("20v6", 99.0))),
         StudyTask("defender-attacker", table_one=("2v3", "3v5", "5v8", "7v10"), unseen=("4v6", "6v9", "10v15"),
-                  preset="cpu-defender-attacker",
+                  preset="cpu-defender-attacker", ablations=(*COMMON_ABLATIONS, "mean summary"),
                   final_targets=(("2v3", 95.0), ("3v5", 97.0), ("5v8", 97.0), ("7v10", 97.0))),
     ),
     # Three stages with unequal --stage-steps (as the CPU presets), every evaluation of the paper study, a few
     # updates; one ablation stands for all (their command lines are checked without training them).
     "smoke": (
         StudyTask("predator-prey", table_one=("3v1", "4v2"), unseen=("5v2",), curriculum="3v1,3v2,4v2",
-                  stage_steps="512,256,256", ablation_steps=512, ablations=("no LSTM",)),
+                  stage_steps="512,256,256", ablation_steps=512, ablations=("paper LSTM",)),
     ),
 }
 

@@ -358,11 +358,11 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
             bullets.append(f"{task} zero-shot against the MLP method on {', '.join(bigger)}: CPF-RGR's stage-1 model "
                            f"is at or above the MLP's on {sum(x >= y for x, y in pairs)} of {len(pairs)} "
                            "(seed, size) pairs.")
-        no_lstm = f"{cpf}, no LSTM"
-        for s in bigger:
-            a, b = _seeds(rows, task, no_lstm, "stage1", s), _seeds(rows, task, cpf, "stage1", s)
-            if a and b:
-                bullets.append(f"{task} {s} zero-shot: {_compare(mean_row(a), mean_row(b))}.")
+        for other_summary in (f"{cpf}, paper LSTM", f"{cpf}, mean summary"):
+            for s in bigger:
+                a, b = _seeds(rows, task, other_summary, "stage1", s), _seeds(rows, task, cpf, "stage1", s)
+                if a and b:
+                    bullets.append(f"{task} {s} zero-shot: {_compare(mean_row(a), mean_row(b))}.")
         bullets += target_bullets(task, "final policy", dict(spec.final_targets), "final", rows)
         unseen = [s for s in final_sizes(spec, stages[task]) if size_kind(s, stages[task]) != "trained"
                   and s not in spec.table_one]
@@ -402,6 +402,7 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
 
 
 INDIVIDUAL_WORDS = "per-agent credit (own potential-based distance shaping and capture credit)"
+SUMMARY_WORDS = {"lstm": "the paper's LSTM, nearest first", "mean": "a projected mean (the paper: an LSTM)"}
 CRITIC_WORDS = {
     "mlp": "a value function with an MLP extractor of its own",
     "graph": "a value function with a graph extractor of its own",
@@ -445,8 +446,9 @@ def setting_differences(points: Sequence[Point]) -> str:
     for task, c in configs.items():
         reward = c.get("reward") or TASK_REWARDS[task]
         credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
-        parts.append(f"{task} trains on the {credit}")
-    parts.append("entity rows that carry distance and direction; opponents read nearest-first by the LSTM")
+        summary = SUMMARY_WORDS[c.get("opponent_summary", "lstm")]
+        parts.append(f"{task} trains on the {credit} and summarises the opponents with {summary}")
+    parts.append("entity rows that carry distance and direction")
     if configs:
         c = next(iter(configs.values()))
         parts.append("one extractor shared by the policy and the value function" if c.get("share_extractor")
