@@ -39,8 +39,9 @@ def test_train_args_defaults_are_the_tuned_settings():
 @pytest.mark.parametrize("argv", [["--task", "defender-attacker"], ["--task=defender-attacker", "--seed", "3"],
                                   ["--method", "transfer", "--task", "defender-attacker"]])
 def test_task_specific_defaults_follow_the_task(argv):
-    """--task picks the task's tuned settings (2 nearest prey, 3 nearest attackers); an explicit option wins."""
-    assert recipes.TASK_SPECIFIC == ("nearest_opponents",)
+    """--task picks the task's tuned settings (2 nearest prey and a mean summary; 3 nearest attackers and the
+    LSTM); an explicit option wins."""
+    assert recipes.TASK_SPECIFIC == ("nearest_opponents", "opponent_summary")
     args = parse_train(argv).args
     assert _settings_of(args) == _settings_of(train_defaults("defender-attacker")) == dataclasses.asdict(
         recipes.tuned("defender-attacker"))
@@ -48,11 +49,15 @@ def test_task_specific_defaults_follow_the_task(argv):
     assert parse_train([*argv, "--nearest-opponents", "1"]).args.nearest_opponents == 1
     assert parse_train(["--nearest-opponents", "None"]).args.nearest_opponents is None
     assert recipes.get("defender-attacker").settings.nearest_opponents == 3
+    assert (args.opponent_summary, parse_train([]).args.opponent_summary) == ("lstm", "mean")
+    assert parse_train([*argv, "--opponent-summary", "mean"]).args.opponent_summary == "mean"
+    assert recipes.get("predator-prey").policy_kwargs["opponent_summary"] == "mean"
     assert recipes.Recipe("predator-prey", "cpf-rgr", 5, 2, "individual").settings == recipes.tuned("predator-prey")
     # The paper presets keep the paper's form on either task.
     assert parse_train(["--preset", "paper-defender-attacker"]).args.nearest_opponents is None
     assert parse_train(["--preset", "paper-predator-prey", "--task", "defender-attacker"]).args.nearest_opponents \
         is None
+    assert parse_train(["--preset", "paper-predator-prey"]).args.opponent_summary == "lstm"
 
 
 @pytest.mark.parametrize("task, method", CASES)

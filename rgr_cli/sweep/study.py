@@ -97,7 +97,8 @@ STUDIES: dict[str, tuple[StudyTask, ...]] = {
     # The targets are issue 20's ("What it must show").
     "paper": (
         StudyTask("predator-prey", table_one=("5v2", "10v4", "15v5", "20v6"), unseen=("6v2", "7v3", "25v8"),
-                  preset="cpu-predator-prey", ablations=(*COMMON_ABLATIONS, "paper LSTM"), zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
+                  preset="cpu-predator-prey", ablations=(*COMMON_ABLATIONS, "paper LSTM"),
+                  zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
                   final_targets=(("5v2", 96.0), ("10v4", 97.0), ("15v5", 99.0), ("20v6", 99.0))),
         StudyTask("defender-attacker", table_one=("2v3", "3v5", "5v8", "7v10"), unseen=("4v6", "6v9", "10v15"),
                   preset="cpu-defender-attacker", ablations=(*COMMON_ABLATIONS, "mean summary"),
