@@ -256,7 +256,7 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
 def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
     from rgr_cli.config import PRESETS, parse_scenarios, parse_stage_steps, train_defaults
     from rgr_cli.sweep.config import load_points, parse_sweep, point_args, save_points
-    from rgr_cli.sweep.study import ABLATIONS, COMMON_ABLATIONS, study_points
+    from rgr_cli.sweep.study import ABLATIONS, study_points
     from rgr_cli.trainer import stage_budgets
 
     args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
@@ -295,12 +295,12 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
         assert dict(ABLATIONS)[p.variant] == p.command[:len(dict(ABLATIONS)[p.variant])]
         assert [e.name for e in p.evaluations] == ["zero_shot"]
         # Every ablation changes the task's default (the summary one swaps the summary the task trains with).
-        flags = dict(ABLATIONS)[p.variant]
-        assert any(getattr(trial, flag[2:].replace("-", "_")) != getattr(train_defaults(task), flag[2:].replace(
-            "-", "_")) for flag in flags[::2])
+        fields = [flag[2:].replace("-", "_") for flag in dict(ABLATIONS)[p.variant][::2]]
+        assert any(getattr(trial, f) != getattr(train_defaults(task), f) for f in fields)
     summaries = {"predator-prey": "paper LSTM", "defender-attacker": "mean summary"}
+    common = ("no intrinsic reward", "intrinsic sign +1", "no prediction loss")
     assert {(p.key.split("__")[0], p.variant, p.seed) for p in ablations} == {
-        (t, v, s) for t in tasks for v in (*COMMON_ABLATIONS, summaries[t]) for s in (0, 1, 2)}
+        (t, v, s) for t in tasks for v in (*common, summaries[t]) for s in (0, 1, 2)}
 
     # The trials as built are what a resumed study runs, whatever the presets say by then.
     save_points(tmp_path / "paper", points)

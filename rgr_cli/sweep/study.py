@@ -34,11 +34,10 @@ ABLATIONS = (
     ("no intrinsic reward", ("--beta", "0")),
     ("intrinsic sign +1", ("--intrinsic-sign", "1")),
     ("no prediction loss", ("--pred-coef", "0", "--beta", "0")),
-    # The opponent summary the task's default does not use (predator-prey: a mean; defender-attacker: the LSTM).
+    # A task trains the one of these two that its default does not use (StudyTask.ablation_variants).
     ("paper LSTM", ("--opponent-summary", "lstm")),
     ("mean summary", ("--opponent-summary", "mean")),
 )
-COMMON_ABLATIONS = ("no intrinsic reward", "intrinsic sign +1", "no prediction loss")
 # Scenarios off the paper's Table I sizes are tested on at most this many episodes (the training scenarios and the
 # Table I sizes get the run's --eval-episodes, 1000 by default): it halves the cost of the widest evaluations.
 OFF_TABLE_EPISODES = 500
@@ -65,14 +64,19 @@ class StudyTask:
     ablation_steps: int | None = None
     """Env steps of an ablation (None: train.py's default budget, which is the preset's stage 1)."""
     ablations: tuple[str, ...] | None = None
-    """Names of the :data:`ABLATIONS` this study trains (None: all of them)."""
+    """Names of the :data:`ABLATIONS` this study trains (None: every one that changes the task's default)."""
     zero_shot_targets: tuple[tuple[str, float], ...] = ()
     """``(size, SR %)`` the stage-1 CPF-RGR model must reach unchanged on every seed (the report counts them)."""
     final_targets: tuple[tuple[str, float], ...] = ()
     """``(size, SR %)`` the final CPF-RGR model must reach on every seed."""
 
     def ablation_variants(self) -> list[tuple[str, tuple[str, ...]]]:
-        return [(name, argv) for name, argv in ABLATIONS if self.ablations is None or name in self.ablations]
+        """The chosen :data:`ABLATIONS`, less those that equal the task's default (the summary it already uses)."""
+        from ..parsing import parse_train
+
+        default = parse_train(["--task", self.task]).args
+        return [(name, argv) for name, argv in ABLATIONS if (self.ablations is None or name in self.ablations)
+                and parse_train([*argv, "--task", self.task]).args != default]
 
     def curriculum_argv(self, study_steps: int | None) -> list[str]:
         """train.py options of the curriculum trials; ``study_steps`` overrides every stage's budget."""
@@ -97,11 +101,10 @@ STUDIES: dict[str, tuple[StudyTask, ...]] = {
     # The targets are issue 20's ("What it must show").
     "paper": (
         StudyTask("predator-prey", table_one=("5v2", "10v4", "15v5", "20v6"), unseen=("6v2", "7v3", "25v8"),
-                  preset="cpu-predator-prey", ablations=(*COMMON_ABLATIONS, "paper LSTM"),
-                  zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
+                  preset="cpu-predator-prey", zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
                   final_targets=(("5v2", 96.0), ("10v4", 97.0), ("15v5", 99.0), ("20v6", 99.0))),
         StudyTask("defender-attacker", table_one=("2v3", "3v5", "5v8", "7v10"), unseen=("4v6", "6v9", "10v15"),
-                  preset="cpu-defender-attacker", ablations=(*COMMON_ABLATIONS, "mean summary"),
+                  preset="cpu-defender-attacker",
                   final_targets=(("2v3", 95.0), ("3v5", 97.0), ("5v8", 97.0), ("7v10", 97.0))),
     ),
     # Three stages with unequal --stage-steps (as the CPU presets), every evaluation of the paper study, a few

@@ -358,7 +358,7 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
             bullets.append(f"{task} zero-shot against the MLP method on {', '.join(bigger)}: CPF-RGR's stage-1 model "
                            f"is at or above the MLP's on {sum(x >= y for x, y in pairs)} of {len(pairs)} "
                            "(seed, size) pairs.")
-        for other_summary in (f"{cpf}, paper LSTM", f"{cpf}, mean summary"):
+        for other_summary in (f"{cpf}, {name}" for name, argv in ABLATIONS if "--opponent-summary" in argv):
             for s in bigger:
                 a, b = _seeds(rows, task, other_summary, "stage1", s), _seeds(rows, task, cpf, "stage1", s)
                 if a and b:
