@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,15 +66,29 @@ class Scenario:
         return scenario
 
 
-def rank_scenario(args: TrainArgs, stage: Scenario, rank: int) -> Scenario:
-    """The scenario data-parallel rank ``rank`` plays in a stage of ``stage``: its --rank-scenarios entry, else the
-    stage's own."""
-    return parse_scenarios(args.rank_scenarios)[rank] if args.rank_scenarios else stage
+def rank_scenario(args: TrainArgs, stage: int, rank: int) -> Scenario:
+    """The scenario data-parallel rank ``rank`` plays in curriculum stage ``stage`` (0-based): its part of a mixed
+    stage (``5v2+10v4``) or its --rank-scenarios entry, else the stage's own."""
+    mix = stage_mixes(args)[stage]
+    if len(mix) > 1:
+        return mix[rank]
+    return parse_scenarios(args.rank_scenarios)[rank] if args.rank_scenarios else mix[0]
 
 
 def parse_scenarios(text: str) -> list[Scenario]:
     """``"5v2,7v3"`` -> ``[Scenario(5, 2), Scenario(7, 3)]``; an empty string gives an empty list."""
     return [Scenario.parse(part) for part in text.split(",") if part.strip()]
+
+
+def parse_stages(text: str) -> list[tuple[Scenario, ...]]:
+    """A curriculum: ``"5v2,5v2+10v4"`` -> ``[(Scenario(5, 2),), (Scenario(5, 2), Scenario(10, 4))]``; a stage
+    written ``A+B`` is a mixed stage (one scenario per data-parallel worker); an empty string gives no stage."""
+    return [tuple(Scenario.parse(p) for p in part.split("+")) for part in text.split(",") if part.strip()]
+
+
+def stage_label(mix: tuple[Scenario, ...]) -> str:
+    """How a stage is written: ``5v2`` or ``5v2+10v4``."""
+    return "+".join(str(s) for s in mix)
 
 
 @dataclass
@@ -101,7 +116,9 @@ class TrainArgs:
     (the default run, then short fine-tuning stages on bigger teams: predator-prey 5v2 -> 10v4 -> 20v6,
     defender-attacker 2v3 -> 5v8 -> 7v10). Other options override a preset."""
     curriculum: str = ""
-    """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights."""
+    """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights. A stage written
+    5v2+10v4 is mixed: one scenario per --workers process (rank 0 the first), every update averaging the gradients
+    of games of every size; its logs, rolling success rate and stage file follow the first."""
     total_timesteps: int | None = recipes.ENV_STEPS
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
     Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
@@ -110,6 +127,9 @@ class TrainArgs:
     stage_steps: str = ""
     """Environment steps of each curriculum stage, comma-separated, one per stage (e.g. 2000000,307200); each a
     multiple of --n-envs. Takes precedence over --total-timesteps and --updates-per-stage."""
+    stage_learning_rates: str = ""
+    """Learning rate of each curriculum stage, comma-separated, one per stage (e.g. 1e-3,3e-4,3e-4: fine-tuning
+    stages at a lower rate); each follows --lr-schedule within its stage. Empty: --learning-rate for every stage."""
     stage_until_success: float | None = None
     """End a stage early once the rolling success rate (last 100 episodes) reaches this fraction, e.g. 0.95."""
     init_from: str | None = None
@@ -235,9 +255,11 @@ class TrainArgs:
     """Parallel games of that evaluation."""
     torch_threads: int = 1
     """torch.set_num_threads (0: leave torch's default)."""
-    workers: int = 1
+    workers: int | None = None
     """Training processes (data-parallel PPO, one per core; CPU only): each plays --n-envs / workers of the games
-    and trains on its share of every minibatch, the gradients averaged between them; the same PPO update sizes."""
+    and trains on its share of every minibatch, the gradients averaged between them; the same PPO update sizes.
+    None: 2 on a CPU run where this process may use 2 or more cores and --n-envs is even (the default run measured
+    faster end to end with both cores, README), else 1; the run's config.json records the number chosen."""
     rank_scenarios: str = ""
     """Mixed-size training: one scenario per --workers process, comma-separated (e.g. 5v2,20v6), the first being the
     run's own (single-stage runs): every update averages the gradients of games of every size; logs, the rolling
@@ -271,11 +293,16 @@ PAPER_PPO = dict(
     checkpoint_every=50,
 )
 
-# Curricula sized for a 2-core CPU: the default run, then short fine-tuning stages on bigger teams (every later stage
-# starts from the one before). Sizes in between and beyond are tested, not trained (docs/cli.md, "Curriculum presets").
-CPU_CURRICULA: dict[str, dict[str, str]] = {
-    "predator-prey": dict(curriculum="5v2,10v4,20v6", stage_steps="2000000,307200,153600"),
-    "defender-attacker": dict(curriculum="2v3,5v8,7v10", stage_steps="2000000,307200,153600"),
+# Curricula sized for a 2-core CPU: the default run, then fine-tuning stages on bigger teams, each a mixed stage that
+# keeps the first stage's size in every update (rank 1 of two workers plays it) at a lower rate, every later stage
+# starting from the one before. Measured (docs/cli.md, "The CPU presets"): one size at a time at the default rate
+# forgot the small teams (defender-attacker 2v3 95.8 -> 84.8 %), the mixed stages at 3e-4 did not. Sizes in between
+# and beyond are tested, not trained.
+CPU_CURRICULA: dict[str, dict[str, str | int]] = {
+    "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="2000000,307200,307200",
+                          stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
+    "defender-attacker": dict(curriculum="2v3,5v8+2v3,3v5+2v3", stage_steps="2000000,307200,307200",
+                              stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
 }
 
 PRESETS: dict[str, dict] = {
@@ -293,7 +320,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
     "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps", "init_from", "start_stage",
-    "workers", "rank_scenarios",
+    "workers", "rank_scenarios", "stage_learning_rates",
 )
 
 
@@ -316,17 +343,51 @@ def preset_defaults(name: str, base: TrainArgs | None = None, task: str | None =
     return dataclasses.replace(base, preset=name, **PRESETS[name])
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def default_workers(args: TrainArgs) -> int:
+    """``--workers``' value when none is given: 2 on a CPU run with 2 usable cores and an even ``--n-envs``, else 1.
+
+    ``--device auto`` asks torch whether CUDA is there (data-parallel PPO runs on the CPU only).
+    """
+    if args.device == "cuda" or args.n_envs % 2 or usable_cores() < 2:
+        return 1
+    if args.device == "auto":
+        import torch as th
+
+        if th.cuda.is_available():
+            return 1
+    return 2
+
+
 def reward_of(args: TrainArgs) -> str:
     """The training reward mode of a run (``--reward``, else the task's default)."""
     return args.reward or TASK_REWARDS[args.task]
 
 
-def learning_rate_at(args: TrainArgs, stage_fraction: float) -> float:
-    """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of its stage's budget: the
-    library's :class:`~sb3_rgr.recipes.HeldThenLinear` at the progress remaining ``1 - stage_fraction``."""
+def parse_stage_learning_rates(text: str) -> list[float]:
+    """``"1e-3,3e-4"`` -> ``[0.001, 0.0003]``; an empty string gives an empty list."""
+    try:
+        return [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise CLIError(f"cannot read --stage-learning-rates {text!r}; write numbers separated by commas") from None
+
+
+def learning_rate_at(args: TrainArgs, stage_fraction: float, stage: int = 0) -> float:
+    """The learning rate of the update that starts at ``stage_fraction`` (0 to 1) of curriculum stage ``stage``'s
+    budget (0-based): the stage's rate (--stage-learning-rates, else --learning-rate) through the library's
+    :class:`~sb3_rgr.recipes.HeldThenLinear` at the progress remaining ``1 - stage_fraction``."""
+    rates = parse_stage_learning_rates(args.stage_learning_rates)
+    rate = rates[stage] if rates else args.learning_rate
     if args.lr_schedule == "linear":
-        return recipes.HeldThenLinear(args.learning_rate, args.lr_decay_from)(1.0 - stage_fraction)
-    return args.learning_rate
+        return recipes.HeldThenLinear(rate, args.lr_decay_from)(1.0 - stage_fraction)
+    return rate
 
 
 def shaping_gamma_of(args: TrainArgs) -> float:
@@ -334,13 +395,20 @@ def shaping_gamma_of(args: TrainArgs) -> float:
     return args.gamma if args.shaping_gamma is None else args.shaping_gamma
 
 
-def stages_of(args: TrainArgs) -> list[Scenario]:
-    """The curriculum stages of a run (one stage when --curriculum is empty)."""
-    stages = parse_scenarios(args.curriculum)
+def stage_mixes(args: TrainArgs) -> list[tuple[Scenario, ...]]:
+    """The scenarios of every curriculum stage, one per data-parallel worker in a mixed stage (``5v2+10v4``), else
+    one (one stage when --curriculum is empty)."""
+    stages = parse_stages(args.curriculum)
     if stages:
         return stages
     default_n, default_m = DEFAULT_SIZES[args.task]
-    return [Scenario(args.agents or default_n, args.opponents or default_m)]
+    return [(Scenario(args.agents or default_n, args.opponents or default_m),)]
+
+
+def stages_of(args: TrainArgs) -> list[Scenario]:
+    """The scenario of every curriculum stage: a mixed stage's first one (rank 0's), which its logs, rolling success
+    rate, stage file and evaluation follow."""
+    return [mix[0] for mix in stage_mixes(args)]
 
 
 def parse_stage_steps(text: str) -> list[int]:
@@ -385,11 +453,23 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("n_hops", "gif_every", "eval_episodes", "torch_threads", "seed"):
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    _require(args.workers >= 1, f"--workers must be >= 1, got {args.workers}")
+    _require(args.workers is not None and args.workers >= 1, f"--workers must be >= 1, got {args.workers}")
     if args.workers > 1:
         _require(args.n_envs % args.workers == 0,
                  f"--n-envs ({args.n_envs}) must be a multiple of --workers ({args.workers}): each plays a share")
         _require(args.device != "cuda", "--workers > 1 runs on the CPU (gloo); drop --device cuda")
+    for mix in stage_mixes(args):
+        if len(mix) > 1:
+            _require(len(mix) == args.workers,
+                     f"mixed stage {stage_label(mix)} needs one --workers process per scenario: --workers "
+                     f"{len(mix)}, got {args.workers}")
+            _require(not args.rank_scenarios, "give mixed curriculum stages (5v2+10v4) or --rank-scenarios, not both")
+    if args.stage_learning_rates:
+        rates = parse_stage_learning_rates(args.stage_learning_rates)
+        _require(len(rates) == len(stages), f"--stage-learning-rates gives {len(rates)} rates for {len(stages)} "
+                                            f"stages ({args.stage_learning_rates!r})")
+        _require(all(math.isfinite(r) and r > 0 for r in rates),
+                 f"every --stage-learning-rates rate must be > 0, got {args.stage_learning_rates!r}")
     if args.rank_scenarios:
         mix = parse_scenarios(args.rank_scenarios)
         _require(len(mix) == args.workers,

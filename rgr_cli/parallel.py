@@ -75,7 +75,7 @@ def data_parallel(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[
     :param target: what the spawned ranks run, called as ``target(args, run_dir, name, resume_from, rank,
         rendezvous)`` (default: the rank's share of the training)
     """
-    if args.workers == 1:
+    if (args.workers or 1) == 1:
         yield
         return
     import torch.distributed as dist

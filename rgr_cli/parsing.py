@@ -16,7 +16,16 @@ from pathlib import Path
 import tyro
 
 from . import runs
-from .config import STRUCTURAL_FIELDS, TASK_NAMES, EvalArgs, TrainArgs, preset_defaults, validate_eval, validate_train
+from .config import (
+    STRUCTURAL_FIELDS,
+    TASK_NAMES,
+    EvalArgs,
+    TrainArgs,
+    default_workers,
+    preset_defaults,
+    validate_eval,
+    validate_train,
+)
 from .errors import CLIError, parse_cli
 
 
@@ -60,6 +69,8 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
                 f"--{f.replace('_', '-')} cannot change on --resume (the run has {getattr(saved, f)!r}, "
                 f"got {getattr(args, f)!r}); start a new run instead"
             )
+    if args.workers is None:
+        args = dataclasses.replace(args, workers=default_workers(args))
     validate_train(args)
     if saved is None:
         name = runs.run_name(args)

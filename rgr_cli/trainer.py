@@ -32,6 +32,8 @@ from .config import (
     rank_scenario,
     reward_of,
     shaping_gamma_of,
+    stage_label,
+    stage_mixes,
     stages_of,
 )
 from .errors import CLIError
@@ -133,7 +135,8 @@ class Trainer:
                  resume_from: tuple[Path, dict[str, Any]] | None = None,
                  on_update: Callable[[dict[str, Any]], None] | None = None, rank: int = 0):
         self.args, self.run_dir, self.name = args, run_dir, name
-        self.rank, self.world = rank, args.workers
+        # None (arguments not through parse_train, which picks the count): no other rank was started.
+        self.rank, self.world = rank, args.workers or 1
         self.on_update = on_update
         self.stages = stages_of(args)
         self.budgets = stage_budgets(args)
@@ -222,14 +225,15 @@ class Trainer:
 
     def _run_stage(self, s: int, logger: RunLogger) -> None:
         args, scenario, budget = self.args, self.stages[s], self.budgets[s]
-        label = f"stage {s + 1}/{len(self.stages)} {scenario}" if len(self.stages) > 1 else str(scenario)
+        written = stage_label(stage_mixes(args)[s])
+        label = f"stage {s + 1}/{len(self.stages)} {written}" if len(self.stages) > 1 else written
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0) + 7919 * self.rank
         # Each data-parallel rank plays its share of the games (of its own size with --rank-scenarios) and builds its
         # minibatches from them.
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
-        mine = rank_scenario(args, scenario, self.rank)
+        mine = rank_scenario(args, s, self.rank)
         env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
                        gamma=shaping_gamma_of(args), clock=args.clock)
         if resuming:
@@ -278,7 +282,7 @@ class Trainer:
             logger.record("curriculum/stage", s + 1)
             logger.record("curriculum/scenario", str(scenario), exclude="tensorboard")
             logger.record("time/updates", self.state.updates + 1)
-            model.lr_schedule = ConstantSchedule(learning_rate_at(args, (self.state.steps - start) / budget))
+            model.lr_schedule = ConstantSchedule(learning_rate_at(args, (self.state.steps - start) / budget, s))
             t0 = time.monotonic()
             model.learn(n_steps * model.n_envs, callback=callback, reset_num_timesteps=False, log_interval=None)
             dt = time.monotonic() - t0

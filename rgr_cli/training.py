@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .config import TrainArgs, stages_of
+from .config import TrainArgs, stage_label, stage_mixes
 from .errors import CLIError
 from .parsing import TrainInvocation
 from .stats import Summary
@@ -54,7 +54,7 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
 
     run_dir.mkdir(parents=True, exist_ok=True)
     runs.save_config(run_dir, args, invocation.name)
-    stages = " -> ".join(str(s) for s in stages_of(args))
+    stages = " -> ".join(stage_label(mix) for mix in stage_mixes(args))
     to_train = sum(stage_budgets(args)[args.start_stage - 1:])
     print(f"run {invocation.name}: {args.method} on {args.task} {stages}, {to_train} env steps, "
           f"{args.n_envs} games x {args.n_steps} steps per update -> {run_dir}", flush=True)

@@ -13,7 +13,15 @@ import torch as th
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rgr_cli.config import CPU_CURRICULA, parse_scenarios, parse_stage_steps  # noqa: E402
+from rgr_cli.config import (  # noqa: E402
+    CPU_CURRICULA,
+    DEFAULT_SIZES,
+    Scenario,
+    parse_stage_learning_rates,
+    parse_stage_steps,
+    stage_mixes,
+    stages_of,
+)
 from rgr_cli.errors import CLIError  # noqa: E402
 from rgr_cli.parsing import parse_train  # noqa: E402
 from rgr_cli.trainer import stage_budgets  # noqa: E402
@@ -26,9 +34,14 @@ th.set_num_threads(1)
 def test_cpu_presets_parse_and_validate(task):
     args = parse_train(["--preset", f"cpu-{task}"]).args
     assert args.task == task and args.curriculum == CPU_CURRICULA[task]["curriculum"]
-    stages = parse_scenarios(args.curriculum)
-    assert str(stages[0]) == ("5v2" if task == "predator-prey" else "2v3")  # the default run is stage 1
-    assert [s.n_agents for s in stages] == sorted(s.n_agents for s in stages)
+    mixes = stage_mixes(args)
+    first = mixes[0]
+    assert first == (Scenario(*DEFAULT_SIZES[task]),)  # the default run is stage 1
+    # Every later stage trains a bigger team beside the first stage's, one per worker, at a lower rate.
+    assert all(len(mix) == 2 == args.workers and mix[1] == first[0] and mix[0].n_agents > first[0].n_agents
+               for mix in mixes[1:])
+    assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate, 3e-4, 3e-4]
+    stages = stages_of(args)
     budgets = stage_budgets(args)
     assert len(budgets) == len(stages) and budgets[0] == 2_000_000
     assert all(b % args.n_envs == 0 for b in budgets)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import socket
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -161,7 +163,42 @@ def test_rank_scenarios_mix_team_sizes_and_resume(tmp_path):
     assert trainer_state(run / "model.zip")["updates"] == 3
 
 
+def test_a_mixed_curriculum_stage_trains_each_rank_on_its_size_at_its_stage_rate(tmp_path):
+    """--curriculum 2v1,2v1+3v1: stage 2 starts from stage 1's weights, rank 1 plays 3v1 games, the stage's rate is
+    its --stage-learning-rates entry, and the final model (rank 0's, 2v1) plays on."""
+    run = tmp_path / "mixed"
+    result = train(*TINY, "--curriculum", "2v1,2v1+3v1", "--workers", "2", "--stage-learning-rates", "1e-3,2e-4",
+                   "--lr-schedule", "constant", "--total-timesteps", "128", "--run-dir", str(run), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert "predator-prey 2v1 -> 2v1+3v1" in result.stdout
+    assert f"stage 2/2 2v1+3v1: initialised from {run / 'stages' / 'stage1_2v1.zip'}" in result.stdout
+    final = model_data(run / "model.zip")
+    assert final["data"]["n_envs"] == 2 * 2  # rank 0: 2 games of 2v1
+    assert trainer_state(run / "model.zip")["scenario"] == "2v1"
+    with zipfile.ZipFile(run / "model.zip") as archive:
+        optimizer = th.load(io.BytesIO(archive.read("policy.optimizer.pth")), weights_only=False)
+    assert optimizer["param_groups"][0]["lr"] == pytest.approx(2e-4)
+
+
+def test_stage_learning_rates_follow_the_schedule_within_each_stage():
+    from rgr_cli.config import learning_rate_at
+
+    args = parse_train(["--curriculum", "5v2,10v4", "--stage-learning-rates", "1e-3,3e-4", "--lr-decay-from",
+                        "0.5", "--workers", "1"]).args
+    assert learning_rate_at(args, 0.25, 0) == pytest.approx(1e-3)
+    assert learning_rate_at(args, 0.25, 1) == pytest.approx(3e-4)
+    assert learning_rate_at(args, 0.75, 1) == pytest.approx(1.5e-4)
+    assert learning_rate_at(parse_train(["--workers", "1"]).args, 0.75) == pytest.approx(5e-4)
+
+
 @pytest.mark.parametrize("argv, reason", [
+    (["--curriculum", "5v2,5v2+10v4", "--workers", "1"], "mixed stage 5v2\+10v4 needs one --workers process per"),
+    (["--curriculum", "5v2,5v2+10v4+20v6", "--workers", "2"], "--workers 3, got 2"),
+    (["--curriculum", "5v2+10v4", "--workers", "2", "--rank-scenarios", "5v2,10v4"], "not both"),
+    (["--curriculum", "5v2,10v4", "--stage-learning-rates", "1e-3"], "gives 1 rates for 2 stages"),
+    (["--curriculum", "5v2,10v4", "--stage-learning-rates", "1e-3,0"], "must be > 0"),
+    (["--curriculum", "5v2,10v4", "--stage-learning-rates", "1e-3,fast"], "cannot read --stage-learning-rates"),
+    (["--curriculum", "5v2,5v2+10x"], "cannot read scenario '10x'"),
     (["--workers", "2", "--rank-scenarios", "5v2"], "one per worker"),
     (["--workers", "2", "--rank-scenarios", "3v1,5v2"], "the first scenario is the run's own"),
     (["--workers", "2", "--rank-scenarios", "5v2,10v4", "--curriculum", "5v2,10v4"], "single-stage"),
@@ -179,3 +216,24 @@ def test_sweep_trials_train_in_one_process_unless_told():
 
     assert _trial_defaults(SweepArgs(), [])[:2] == ["--workers", "1"]
     assert "--workers" not in _trial_defaults(SweepArgs(), ["--workers", "2"])
+
+
+def test_the_default_worker_count_follows_the_machine_and_the_run(monkeypatch):
+    """No --workers: 2 on a CPU run with 2 usable cores and an even --n-envs, else 1."""
+    from rgr_cli import config
+
+    monkeypatch.setattr(config, "usable_cores", lambda: 2)
+    assert parse_train([]).args.workers == 2
+    assert parse_train(["--device", "cpu", "--task", "defender-attacker"]).args.workers == 2
+    assert parse_train(["--n-envs", "33", "--total-timesteps", "330"]).args.workers == 1
+    assert parse_train(["--device", "cuda"]).args.workers == 1
+    assert parse_train(["--workers", "1"]).args.workers == 1
+    monkeypatch.setattr(config, "usable_cores", lambda: 1)
+    assert parse_train([]).args.workers == 1
+    monkeypatch.setattr(config, "usable_cores", lambda: 16)
+    assert parse_train(["--device", "cpu"]).args.workers == 2
+    import torch as th
+
+    monkeypatch.setattr(th.cuda, "is_available", lambda: True)
+    assert parse_train([]).args.workers == 1
+    assert config.TrainArgs().workers is None

@@ -13,7 +13,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--total-timesteps", "64", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1",
-        "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0"]
+        "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0", "--workers", "1"]
 
 
 def _run(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:

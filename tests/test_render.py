@@ -17,7 +17,7 @@ from rgr_cli.model import make_env
 from rgr_cli.rollout import greedy_policy, random_policy, render_episode
 
 TINY = ["--total-timesteps", "64", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1",
-        "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0", "--no-progress"]
+        "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0", "--no-progress", "--workers", "1"]
 
 
 def _task(name: str = "predator-prey", seed: int = 0, **options):

@@ -97,7 +97,8 @@ def finished_run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("run") / "pp"
     subprocess.run([sys.executable, "train.py", "--agents", "2", "--opponents", "1", "--total-timesteps", "64",
                     "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "8", "--n-hops", "1", "--n-minibatches", "2",
-                    "--max-cycles", "8", "--eval-episodes", "0", "--checkpoint-every", "1", "--run-dir", str(run)],
+                    "--max-cycles", "8", "--eval-episodes", "0", "--checkpoint-every", "1", "--workers", "1",
+                    "--run-dir", str(run)],
                    cwd=ROOT, env=_env(), check=True, capture_output=True, timeout=300)
     return run
 

@@ -254,7 +254,7 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
 
 
 def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
-    from rgr_cli.config import PRESETS, parse_scenarios, parse_stage_steps, train_defaults
+    from rgr_cli.config import PRESETS, parse_stage_steps, parse_stages, train_defaults
     from rgr_cli.sweep.config import load_points, parse_sweep, point_args, save_points
     from rgr_cli.sweep.study import ABLATIONS, study_points
     from rgr_cli.trainer import stage_budgets
@@ -270,10 +270,12 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
     for p in curricula:
         task = p.key.split("__")[0]
         preset = PRESETS[f"cpu-{task}"]
-        assert p.command[-2:] == ("--preset", f"cpu-{task}")
+        # The preset's mixed stages need its two workers, where a sweep trial would train in one process.
+        assert p.command[-4:] == ("--preset", f"cpu-{task}", "--workers", "2")
         trial = point_args(p)
+        assert trial.workers == 2 and trial.stage_learning_rates == preset["stage_learning_rates"]
         # The stages and budgets are the preset's as it is now, not a copy.
-        assert p.scenario == "-".join(map(str, parse_scenarios(preset["curriculum"])))
+        assert p.scenario == "-".join(str(mix[0]) for mix in parse_stages(preset["curriculum"]))
         assert stage_budgets(trial) == parse_stage_steps(preset["stage_steps"])
         evaluations = {e.name: e for e in p.evaluations}
         assert evaluations["zero_shot"].stage == 1 and evaluations["final"].stage == 3
@@ -287,7 +289,7 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
     for p in ablations:
         task = p.key.split("__")[0]
         trial = point_args(p)
-        first = parse_scenarios(PRESETS[f"cpu-{task}"]["curriculum"])[0]
+        first = parse_stages(PRESETS[f"cpu-{task}"]["curriculum"])[0][0]
         assert (trial.agents, trial.opponents, trial.curriculum) == (first.n_agents, first.n_opponents, "")
         # train.py's default budget, which is the preset's stage 1 (the default run).
         assert trial.total_timesteps == train_defaults(task).total_timesteps == stage_budgets(point_args(

@@ -25,7 +25,7 @@ from sb3_rgr import layout  # noqa: E402
 th.set_num_threads(1)
 
 TINY = ["--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1", "--n-minibatches", "2",
-        "--max-cycles", "20", "--eval-episodes", "0"]
+        "--max-cycles", "20", "--eval-episodes", "0", "--workers", "1"]
 
 
 def _env(**extra: str) -> dict[str, str]:

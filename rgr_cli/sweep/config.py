@@ -18,7 +18,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from ..config import DEFAULT_SIZES, METHOD_NAMES, TASK_NAMES, Method, Scenario, Task, TrainArgs, parse_scenarios
+from ..config import (
+    DEFAULT_SIZES,
+    METHOD_NAMES,
+    TASK_NAMES,
+    Method,
+    Scenario,
+    Task,
+    TrainArgs,
+    parse_scenarios,
+    parse_stages,
+    stage_label,
+)
 from ..errors import CLIError
 
 SWEEP_FILE = "sweep.json"
@@ -168,7 +179,7 @@ def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
     scenarios = parse_scenarios(args.scenarios)
     _require(len(set(scenarios)) == len(scenarios), f"--scenarios has repeats: {args.scenarios}")
     _require(not (scenarios and args.curriculum), "give --scenarios or --curriculum, not both")
-    parse_scenarios(args.curriculum)
+    parse_stages(args.curriculum)
     _require(args.cpus is None or args.cpus >= 1, f"--cpus must be >= 1, got {args.cpus}")
     _require(math.isfinite(args.cpus_per_trial) and args.cpus_per_trial > 0,
              f"--cpus-per-trial must be > 0, got {args.cpus_per_trial}")
@@ -200,7 +211,7 @@ def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
 
 def _scenario_labels(args: SweepArgs) -> list[str]:
     if args.curriculum:
-        return ["-".join(str(s) for s in parse_scenarios(args.curriculum))]
+        return ["-".join(stage_label(mix) for mix in parse_stages(args.curriculum))]
     scenarios = parse_scenarios(args.scenarios) or [Scenario(*DEFAULT_SIZES[args.task])]
     return [str(s) for s in scenarios]
 
@@ -241,7 +252,7 @@ def make_point(args: SweepArgs, train_argv: Sequence[str], root: Path, task: str
     key = f"{task}__{method}{slug}__{label}__{seed}"
     run_dir = root / key
     command = (*train_argv, *variant_argv, "--task", task, "--method", method, "--seed", str(seed), *size)
-    argv = (*command, *_trial_defaults(args, train_argv), "--wandb-group", sweep_name(args))
+    argv = (*command, *_trial_defaults(args, list(command)), "--wandb-group", sweep_name(args))
     try:
         parse_train([*argv, "--run-dir", str(run_dir)])
     except CLIError as exc:

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import Scenario, stages_of
+from ..config import Scenario, TrainArgs, stage_mixes, stages_of
 from ..evaluation import generalization_scenarios
 from .config import Evaluation, Point, SweepArgs, make_point
 
@@ -84,12 +84,18 @@ class StudyTask:
         stage_steps = self.stage_steps
         if study_steps is not None:
             stage_steps = ",".join([str(study_steps)] * len(self.stages(argv)))
-        return [*argv, *(["--stage-steps", stage_steps] if stage_steps else [])]
+        argv = [*argv, *(["--stage-steps", stage_steps] if stage_steps else [])]
+        # A mixed stage needs one worker per scenario, where a sweep trial would otherwise train in one process.
+        width = max(len(mix) for mix in stage_mixes(self._args(argv)))
+        return [*argv, *(["--workers", str(width)] if width > 1 else [])]
 
-    def stages(self, argv: Sequence[str]) -> list[Scenario]:
+    def _args(self, argv: Sequence[str]) -> TrainArgs:
         from ..parsing import parse_train
 
-        return stages_of(parse_train([*argv, "--task", self.task]).args)
+        return parse_train([*argv, "--task", self.task]).args
+
+    def stages(self, argv: Sequence[str]) -> list[Scenario]:
+        return stages_of(self._args(argv))
 
     def ablation_argv(self, first: Scenario, study_steps: int | None) -> list[str]:
         steps = study_steps if study_steps is not None else self.ablation_steps
