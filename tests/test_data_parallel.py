@@ -192,7 +192,7 @@ def test_stage_learning_rates_follow_the_schedule_within_each_stage():
 
 
 @pytest.mark.parametrize("argv, reason", [
-    (["--curriculum", "5v2,5v2+10v4", "--workers", "1"], "mixed stage 5v2\+10v4 needs one --workers process per"),
+    (["--curriculum", "5v2,5v2+10v4", "--workers", "1"], r"mixed stage 5v2\+10v4 needs one --workers process per"),
     (["--curriculum", "5v2,5v2+10v4+20v6", "--workers", "2"], "--workers 3, got 2"),
     (["--curriculum", "5v2+10v4", "--workers", "2", "--rank-scenarios", "5v2,10v4"], "not both"),
     (["--curriculum", "5v2,10v4", "--stage-learning-rates", "1e-3"], "gives 1 rates for 2 stages"),
