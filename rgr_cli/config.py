@@ -95,8 +95,8 @@ def stage_label(mix: tuple[Scenario, ...]) -> str:
 class TrainArgs:
     """Train CPF-RGR, TRANSFER or the MLP baseline on predator-prey or defender-attacker.
 
-    With no arguments: CPF-RGR on predator-prey 5v2, 2M environment steps (about 30 minutes of one CPU
-    core), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
+    With no arguments: CPF-RGR on predator-prey 5v2, 1.6M environment steps on two workers (about 10 minutes of a
+    2-core CPU), then an evaluation table (MR / SR / EL). --preset paper-predator-prey / paper-defender-attacker runs
     the paper's curriculum, --preset cpu-predator-prey / cpu-defender-attacker a curriculum sized for a CPU.
     Budgets count environment steps (one step of one game).
     """
@@ -121,7 +121,8 @@ class TrainArgs:
     of games of every size; its logs, rolling success rate and stage file follow the first."""
     total_timesteps: int | None = recipes.ENV_STEPS
     """Environment steps of the whole run (one step of one game; stages share it evenly); a multiple of --n-envs.
-    Takes precedence over --updates-per-stage; None: use --updates-per-stage."""
+    Takes precedence over --updates-per-stage; None: use --updates-per-stage. Task default: 1.6M on predator-prey,
+    2M on defender-attacker."""
     updates_per_stage: int | None = None
     """PPO updates (rollouts of --n-envs x --n-steps) per curriculum stage, used when --total-timesteps is None."""
     stage_steps: str = ""
@@ -299,7 +300,7 @@ PAPER_PPO = dict(
 # forgot the small teams (defender-attacker 2v3 95.8 -> 84.8 %), the mixed stages at 3e-4 did not. Sizes in between
 # and beyond are tested, not trained.
 CPU_CURRICULA: dict[str, dict[str, str | int]] = {
-    "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="2000000,307200,307200",
+    "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="1600000,307200,307200",
                           stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
     "defender-attacker": dict(curriculum="2v3,5v8+2v3,3v5+2v3", stage_steps="2000000,307200,307200",
                               stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
@@ -328,7 +329,8 @@ def train_defaults(task: str = "predator-prey") -> TrainArgs:
     """train.py's defaults on ``task``: the class defaults with the task's own tuned settings
     (:data:`sb3_rgr.recipes.TASK_SETTINGS`)."""
     tuned = recipes.tuned(task)
-    return TrainArgs(task=task, **{name: getattr(tuned, name) for name in recipes.TASK_SPECIFIC})
+    return TrainArgs(task=task, total_timesteps=recipes.TASK_ENV_STEPS[task],
+                     **{name: getattr(tuned, name) for name in recipes.TASK_SPECIFIC})
 
 
 def preset_defaults(name: str, base: TrainArgs | None = None, task: str | None = None) -> TrainArgs:

@@ -25,7 +25,7 @@ schedule with ``progress_remaining = 1 - num_timesteps / total`` *after* each ro
 update's start. :class:`HeldThenLinear` adds that rollout back (``lead``), so ``model.learn(recipe.total_timesteps)``
 on the recipe's env gives every update the rate train.py gives it for a one-stage run with the same budget. One
 difference stays: train.py ends a stage exactly on its budget with a shorter last rollout, while SB3 always collects
-whole rollouts (2M env steps are 976 rollouts of 32 x 64 and a part; ``learn`` collects 977 full ones, the last one
+whole rollouts (1.6M env steps are 390 rollouts of 64 x 64 and a part; ``learn`` collects 391 full ones, the last one
 at the rate train.py's short one gets). A curriculum is one recipe (and one ``learn`` call) per stage.
 """
 
@@ -46,9 +46,12 @@ TASK_REWARDS: dict[str, str] = {"predator-prey": "individual", "defender-attacke
 (docs/cli.md): per-agent credit pays in predator-prey, the team reward in defender-attacker."""
 DEFAULT_SIZES: dict[str, tuple[int, int]] = {"predator-prey": (5, 2), "defender-attacker": (2, 3)}
 """The training scenario ``(N agents, M opponents)`` of each task when none is given."""
-ENV_STEPS: int = 2_000_000
-"""The budget of every task and method in environment steps (one step of one game; SB3 counts ``N`` rows per
-game step)."""
+TASK_ENV_STEPS: dict[str, int] = {"predator-prey": 1_600_000, "defender-attacker": 2_000_000}
+"""The budget of each task, every method, in environment steps (one step of one game; SB3 counts ``N`` rows per
+game step): what fits 10 minutes of train.py on two cores (README, "The default run"; predator-prey's 1.6M is one
+shorter than defender-attacker's, whose team of 2 costs less per game step)."""
+ENV_STEPS: int = TASK_ENV_STEPS["predator-prey"]
+"""The default task's budget (:data:`TASK_ENV_STEPS`)."""
 EPISODE_WINDOW: int = 100
 """Episodes in SB3's rolling episode statistics (``stats_window_size`` counts rows, ``N`` per episode)."""
 
@@ -64,7 +67,9 @@ class Settings:
     ``n_envs``, ...); :data:`TUNED` holds the values, ``dataclasses.replace(TUNED, ...)`` or :func:`get`'s
     keyword arguments change some.
 
-    :param n_envs: parallel games (the VecEnv has ``n_envs * N`` rows)
+    :param n_envs: parallel games (the VecEnv has ``n_envs * N`` rows); 64 gives each of train.py's two workers
+        the 32 games one process played before, so an update costs a worker what it cost one process and covers
+        twice the env steps (it learned as much per env step: README, "The default run")
     :param n_steps: steps per game in one rollout
     :param learning_rate: Adam's learning rate (the held one with ``lr_schedule="linear"``)
     :param lr_schedule: ``"linear"``: held until ``lr_decay_from``, then linearly down to 0 (:class:`HeldThenLinear`);
@@ -99,7 +104,7 @@ class Settings:
     :param max_cycles: episode limit in steps
     """
 
-    n_envs: int = 32
+    n_envs: int = 64
     n_steps: int = 64
     learning_rate: float = 1e-3
     lr_schedule: Literal["constant", "linear"] = "linear"
@@ -255,7 +260,8 @@ class Recipe:
     :param n_agents: team size ``N`` of the training scenario
     :param n_opponents: opponents ``M`` of the training scenario
     :param reward: the env's training reward mode (``"individual"`` or ``"team"``)
-    :param env_steps: the budget in environment steps (one step of one game)
+    :param env_steps: the budget in environment steps (one step of one game; ``None``: the task's,
+        :data:`TASK_ENV_STEPS`)
     :param settings: the PPO, architecture and env settings (``None``: the task's, :func:`tuned`)
     """
 
@@ -264,10 +270,12 @@ class Recipe:
     n_agents: int
     n_opponents: int
     reward: str
-    env_steps: int = ENV_STEPS
+    env_steps: int | None = None
     settings: Settings | None = None
 
     def __post_init__(self) -> None:
+        if self.env_steps is None:
+            object.__setattr__(self, "env_steps", TASK_ENV_STEPS[self.task])
         if self.settings is None:
             object.__setattr__(self, "settings", tuned(self.task))
 
@@ -311,7 +319,7 @@ class Recipe:
 
 
 def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_opponents: int | None = None, *,
-        reward: str | None = None, env_steps: int = ENV_STEPS, **settings: Any) -> Recipe:
+        reward: str | None = None, env_steps: int | None = None, **settings: Any) -> Recipe:
     """The tuned recipe of ``method`` on ``task`` (train.py's defaults for the same options).
 
     :param task: ``"predator-prey"`` or ``"defender-attacker"``
@@ -320,7 +328,7 @@ def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_oppon
     :param n_agents: team size of the training scenario (``None``: the task's, :data:`DEFAULT_SIZES`)
     :param n_opponents: opponents of the training scenario (``None``: the task's)
     :param reward: the training reward mode (``None``: the task's, :data:`TASK_REWARDS`)
-    :param env_steps: the budget in environment steps
+    :param env_steps: the budget in environment steps (``None``: the task's, :data:`TASK_ENV_STEPS`)
     :param settings: fields of :class:`Settings` to change from the task's (:func:`tuned`), e.g. ``hidden_dim=128``
     :raises ValueError: an unknown task, method, reward or setting, or a size or budget below 1
     """
@@ -331,6 +339,7 @@ def get(task: str, method: str = "cpf-rgr", n_agents: int | None = None, n_oppon
     default_n, default_m = DEFAULT_SIZES[task]
     n_agents = default_n if n_agents is None else n_agents
     n_opponents = default_m if n_opponents is None else n_opponents
+    env_steps = TASK_ENV_STEPS[task] if env_steps is None else env_steps
     for name, value in (("n_agents", n_agents), ("n_opponents", n_opponents), ("env_steps", env_steps)):
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")

@@ -21,6 +21,7 @@ from rgr_cli.config import (  # noqa: E402
     parse_stage_steps,
     stage_mixes,
     stages_of,
+    train_defaults,
 )
 from rgr_cli.errors import CLIError  # noqa: E402
 from rgr_cli.parsing import parse_train  # noqa: E402
@@ -43,7 +44,7 @@ def test_cpu_presets_parse_and_validate(task):
     assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate, 3e-4, 3e-4]
     stages = stages_of(args)
     budgets = stage_budgets(args)
-    assert len(budgets) == len(stages) and budgets[0] == 2_000_000
+    assert len(budgets) == len(stages) and budgets[0] == train_defaults(task).total_timesteps
     assert all(b % args.n_envs == 0 for b in budgets)
     # The task's own tuned settings, not the paper's form.
     assert (args.nearest_allies, args.nearest_opponents) == (4, 2 if task == "predator-prey" else 3)

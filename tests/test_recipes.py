@@ -26,13 +26,17 @@ def _settings_of(args: TrainArgs) -> dict:
 def test_train_args_defaults_are_the_tuned_settings():
     args = parse_train([]).args
     assert _settings_of(args) == _settings_of(TrainArgs()) == dataclasses.asdict(recipes.tuned("predator-prey"))
-    assert args.total_timesteps == recipes.ENV_STEPS == 2_000_000
+    assert args.total_timesteps == recipes.ENV_STEPS == recipes.TASK_ENV_STEPS["predator-prey"] == 1_600_000
+    assert parse_train(["--task", "defender-attacker"]).args.total_timesteps == 2_000_000
+    assert recipes.get("defender-attacker").env_steps == 2_000_000 == recipes.Recipe(
+        "defender-attacker", "mlp", 2, 3, "team").env_steps
+    assert recipes.get("predator-prey", env_steps=1000).total_timesteps == 5000
     assert (args.task, args.method, args.agents, args.opponents) == ("predator-prey", "cpf-rgr", None, None)
     assert recipes.get("predator-prey").settings == recipes.tuned("predator-prey")
     tuned = recipes.TUNED
     assert (tuned.learning_rate, tuned.lr_schedule, tuned.lr_decay_from, tuned.ent_coef) == (1e-3, "linear", 0.5, 0.003)
     assert (tuned.n_envs, tuned.n_steps, tuned.n_minibatches, tuned.n_epochs, tuned.hidden_dim, tuned.critic) == (
-        32, 64, 16, 4, 64, "mlp")
+        64, 64, 16, 4, 64, "mlp")
     assert (tuned.relation_residual, tuned.nearest_allies, tuned.nearest_opponents) == (True, 4, 3)
 
 
@@ -95,16 +99,17 @@ def test_train_py_builds_the_recipes_model(task, method, monkeypatch):
                  "pred_coef", "beta", "intrinsic_sign", "n_envs", "_stats_window_size"):
         assert getattr(cli, name) == getattr(lib, name), name
     assert cli.clip_range(0.3) == lib.clip_range(0.3) == 0.2
-    assert (lib.n_steps, lib.batch_size, lib._stats_window_size) == (64, 128 * 6, 600)
+    assert (lib.n_steps, lib.batch_size, lib._stats_window_size) == (64, 256 * 6, 600)
     # Same seed, same architecture: the same initial weights.
     cli_state, lib_state = cli.policy.state_dict(), lib.policy.state_dict()
     assert cli_state.keys() == lib_state.keys()
     assert all(th.equal(cli_state[k], lib_state[k]) for k in cli_state)
 
-    # train.py's update k starts at k / 977 of the budget; SB3 asks for its rate after that update's rollout.
+    # train.py's update k starts at k / n of the budget; SB3 asks for its rate after that update's rollout.
     rows_per_update = recipe.settings.n_envs * recipe.settings.n_steps * SCENARIO.n_agents
     assert recipe.total_timesteps == args.total_timesteps * SCENARIO.n_agents
-    for k in (0, 1, 300, 488, 489, 700, 975, 976):
+    n = -(-args.total_timesteps // (args.n_envs * args.n_steps))
+    for k in (0, 1, n // 3, n // 2 - 1, n // 2, n // 2 + 1, 3 * n // 4, n - 2, n - 1):
         lib._update_current_progress_remaining((k + 1) * rows_per_update, recipe.total_timesteps)
         train_py = learning_rate_at(args, k * args.n_envs * args.n_steps / args.total_timesteps)
         assert lib.lr_schedule(lib._current_progress_remaining) == pytest.approx(train_py, rel=1e-9, abs=1e-15), k
@@ -161,7 +166,7 @@ def test_schedule_values():
     for f in (0.0, 0.3, 0.5, 0.6, 0.99):
         assert learning_rate_at(TrainArgs(), f) == schedule(1.0 - f)
     recipe = recipes.get("defender-attacker", "mlp")
-    assert recipe.learning_rate == recipes.HeldThenLinear(1e-3, 0.5, lead=32 * 64 / 2_000_000)
+    assert recipe.learning_rate == recipes.HeldThenLinear(1e-3, 0.5, lead=64 * 64 / 2_000_000)
     assert recipes.get("defender-attacker", lr_schedule="constant", learning_rate=3e-4).learning_rate == 3e-4
     with pytest.raises(ValueError, match=r"decay_from must be in \[0, 1\)"):
         recipes.HeldThenLinear(1e-3, decay_from=1.0)
@@ -171,7 +176,7 @@ def test_recipe_fields():
     recipe = recipes.get("defender-attacker", "transfer")
     assert (recipe.n_agents, recipe.n_opponents, recipe.reward, recipe.policy) == (2, 3, "team", "RGRPolicy")
     assert recipe.total_timesteps == 2 * 2_000_000 and recipe.env_steps == 2_000_000
-    assert recipe.env_kwargs == dict(n_envs=32, n_agents=2, n_opponents=3, reward="team", max_cycles=50,
+    assert recipe.env_kwargs == dict(n_envs=64, n_agents=2, n_opponents=3, reward="team", max_cycles=50,
                                      shaping_gamma=0.99)
     assert recipe.model_kwargs["policy_kwargs"] == recipe.policy_kwargs and recipe.policy_kwargs["hidden_dim"] == 64
     recipe.model_kwargs["policy_kwargs"]["hidden_dim"] = 8  # a fresh dict every time
