@@ -27,6 +27,12 @@ TASKS = {
 }
 
 
+def task_of_env_name(env_name: str | None) -> str | None:
+    """The task whose versioned env name is ``env_name`` (``"predator_prey_v0"`` -> ``"predator-prey"``), else
+    ``None``."""
+    return next((spec.name for spec in TASKS.values() if spec.env_name == env_name), None)
+
+
 def get_task(name: str) -> TaskSpec:
     """Look a task up by name (``predator-prey`` / ``defender-attacker``; ``_`` accepted for ``-``)."""
     key = str(name).replace("_", "-")

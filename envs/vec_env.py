@@ -45,6 +45,8 @@ class NativeVecEnv(VecEnv):
         )
         self.render_mode = render_mode
         super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))
+        # The versioned env name, as the PettingZoo env's: RGRPPO saves it, so a bare model file names its task.
+        self.metadata = {**self.metadata, "name": spec.env_name}
         self._actions: np.ndarray | None = None
         self._game_seeds: list[int | None] = [None] * self.n_envs
 
@@ -162,7 +164,9 @@ def _supersuit_vec_env(task: str, n_envs: int, render_mode: str | None, **option
     par = AdversarialParallelEnv(task, render_mode=render_mode, **options)
     markov = ss.pettingzoo_env_to_vec_env_v1(par)
     concat = ss.concat_vec_envs_v1(markov, n_envs, num_cpus=0, base_class="gymnasium")
-    return _FixedSB3VecEnvWrapper(concat)
+    wrapped = _FixedSB3VecEnvWrapper(concat)
+    wrapped.metadata = dict(par.metadata)  # SuperSuit's wrapper has none; the env's carries its versioned name
+    return wrapped
 
 
 def make_vec_env(

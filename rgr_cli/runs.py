@@ -236,10 +236,18 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         if task not in ("auto", run_task):
             raise CLIError(f"{path} was trained on {run_task}, not {task}")
     else:
-        if task == "auto":
-            raise CLIError(f"{path} was not written by train.py; pass --task (and --agents/--opponents)")
-        run_task, max_cycles = task, 50
-        space = read_model_info(path).get("observation_space")
+        from envs.tasks import task_of_env_name
+
+        info = read_model_info(path)
+        # RGRPPO.save records the env's versioned name; files saved before it did need --task.
+        saved_task = task_of_env_name(info.get("env_name"))
+        if task == "auto" and saved_task is None:
+            raise CLIError(f"{path} names no task (not written by train.py, nor by RGRPPO.save from one of this "
+                           "package's envs); pass --task (and --agents/--opponents)")
+        if task not in ("auto", saved_task) and saved_task is not None:
+            raise CLIError(f"{path} was trained on {saved_task}, not {task}")
+        run_task, max_cycles = (saved_task if task == "auto" else task), 50
+        space = info.get("observation_space")
         from sb3_rgr import layout
 
         trained_on = Scenario(*layout.check_space(space))

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from rgr_cli.errors import CLIError
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--total-timesteps", "64", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1",
         "--n-minibatches", "2", "--max-cycles", "8", "--eval-episodes", "0", "--workers", "1"]
@@ -147,7 +149,8 @@ def test_wrong_task_for_a_run_is_refused(runs):
 
 def test_model_files_saved_by_rgrppo_need_no_method_flag(tmp_path):
     """Files written by ``RGRPPO.save`` outside train.py (the class defaults keep ``opponent_graph`` out of the
-    saved policy kwargs): evaluate.py reads the method from the policy class and kwargs in the file."""
+    saved policy kwargs): evaluate.py reads the method from the policy class and kwargs in the file, and the task
+    from the env name RGRPPO saved; a file without one (saved before RGRPPO recorded it) needs --task."""
     import envs
     from rgr_cli import runs as run_folders
     from sb3_rgr import RGRPPO
@@ -166,7 +169,8 @@ def test_model_files_saved_by_rgrppo_need_no_method_flag(tmp_path):
     assert [run_folders.resolve_policy(str(tmp_path / name), task="predator-prey").method for name in made] == [
         "cpf-rgr", "transfer", "mlp"
     ]
-    _run("evaluate.py", *(str(tmp_path / name) for name in made), "--task", "predator-prey", "--episodes", "2",
+    assert RGRPPO.load(tmp_path / "cpf.zip", device="cpu").env_name == "predator_prey_v0"
+    _run("evaluate.py", *(str(tmp_path / name) for name in made), "--episodes", "2",
          "--n-envs", "2", "--no-references", "--out-dir", str(tmp_path / "eval"))
     rows = _rows(tmp_path / "eval" / "results.json")
     assert [(r["policy"], r["method"], r["trained_on"]) for r in rows] == [
@@ -175,3 +179,10 @@ def test_model_files_saved_by_rgrppo_need_no_method_flag(tmp_path):
     refused = _run("evaluate.py", str(tmp_path / "cpf.zip"), "--task", "predator-prey", "--method", "mlp",
                    "--episodes", "1", check=False)
     assert refused.returncode == 2 and "holds a cpf-rgr policy, not mlp" in refused.stderr
+    wrong = _run("evaluate.py", str(tmp_path / "cpf.zip"), "--task", "defender-attacker", "--episodes", "1",
+                 check=False)
+    assert wrong.returncode == 2 and "was trained on predator-prey, not defender-attacker" in wrong.stderr
+    old = Path(__file__).parent / "data" / "old_cpf_rgr_3v1.zip"  # written before RGRPPO saved the env name
+    with pytest.raises(CLIError, match="names no task"):
+        run_folders.resolve_policy(str(old))
+    assert run_folders.resolve_policy(str(old), task="predator-prey").task == "predator-prey"

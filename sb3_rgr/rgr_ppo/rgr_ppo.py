@@ -33,6 +33,16 @@ SelfRGRPPO = TypeVar("SelfRGRPPO", bound="RGRPPO")
 DEFAULT_MINIBATCHES = 32
 
 
+def env_name(env: VecEnv) -> str | None:
+    """The ``metadata["name"]`` of ``env`` or of the first VecEnv it wraps that has one (``None`` if none does)."""
+    while env is not None:
+        name = (getattr(env, "metadata", None) or {}).get("name")
+        if name:
+            return str(name)
+        env = getattr(env, "venv", None)
+    return None
+
+
 def seed_vec_env(env: VecEnv, seed: int) -> None:
     """Seed a VecEnv, also one built on SuperSuit's ConcatVecEnv.
 
@@ -172,6 +182,12 @@ class RGRPPO(PPO):
                 f"N={self.n_agents}"
             )
         self.intrinsic = IntrinsicReward(self.beta, self.intrinsic_sign)
+        # Saved with the model, so that a bare model file says which env trained it (None: the env has no name;
+        # a model loaded without an env keeps the name it was saved with).
+        if self.env is not None:
+            self.env_name = env_name(self.env)
+        else:
+            self.env_name = getattr(self, "env_name", None)
         super()._setup_model()
         # Saved with the model, so that load_for_env rebuilds the same input width on another team size.
         self.policy_kwargs = {**self.policy_kwargs, **self.policy.size_kwargs()}
