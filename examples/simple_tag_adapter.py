@@ -75,8 +75,9 @@ class Args:
     env_steps: int = 81_920
     """training budget in environment steps (one step of one game; SB3 counts num_adversaries rows per step); the
     study's, where the pilot's catches flattened"""
-    n_envs: int = recipes.TUNED.n_envs
-    """copies of simple_tag in training (each gives one VecEnv row per adversary); the recipe's"""
+    n_envs: int = 32
+    """copies of simple_tag in training (each gives one VecEnv row per adversary); the study's (docs/plugin.md), the
+    one-process recipe's before it moved to 64 games for train.py's two workers"""
     n_steps: int = recipes.TUNED.n_steps
     """steps per copy in one rollout; the recipe's"""
     test_episodes: int = 400

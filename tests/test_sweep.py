@@ -328,8 +328,8 @@ def test_study_report_renders_before_any_trial_has_finished(tmp_path):
     assert "0 of 42 trials finished" in text and "No trial has finished yet." in text
     sections = _sections(text)
     table_one = _section(sections, "Table I: predator-prey")
-    assert [r[0] for r in table_one if r[0]] == ["5v2 (trained)", "10v4 (trained)", "15v5 (between)",
-                                                 "20v6 (trained)"]
+    assert [r[0] for r in table_one if r[0]] == ["5v2 (trained)", "10v4 (trained)", "15v5 (trained)",
+                                                 "20v6 (beyond)"]
     paper = [r[6] for r in table_one if r[1] == "CPF-RGR" and r[2] == "**mean**"]
     assert paper == ["96.2 / 30.5", "89.0 (OCR unclear) / 27.7", "99.6 / 25.1", "99.9 / 22.4"]
     assert all(r[4] == "pending" for r in table_one)
