@@ -368,6 +368,12 @@ def default_workers(args: TrainArgs) -> int:
     return 2
 
 
+def worker_count(args: TrainArgs) -> int:
+    """The data-parallel processes of a run: ``--workers``, where ``None`` (not yet chosen: parse_train chooses it
+    with :func:`default_workers`) is one process."""
+    return args.workers or 1
+
+
 def reward_of(args: TrainArgs) -> str:
     """The training reward mode of a run (``--reward``, else the task's default)."""
     return args.reward or TASK_REWARDS[args.task]
@@ -455,9 +461,8 @@ def validate_train(args: TrainArgs) -> None:
         _require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("n_hops", "gif_every", "eval_episodes", "torch_threads", "seed"):
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    # None: not yet chosen (parse_train chooses it); the arguments then describe a one-process run.
     _require(args.workers is None or args.workers >= 1, f"--workers must be >= 1, got {args.workers}")
-    if (args.workers or 1) > 1:
+    if worker_count(args) > 1:
         _require(args.n_envs % args.workers == 0,
                  f"--n-envs ({args.n_envs}) must be a multiple of --workers ({args.workers}): each plays a share")
         _require(args.device != "cuda", "--workers > 1 runs on the CPU (gloo); drop --device cuda")

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from .config import TrainArgs
+from .config import TrainArgs, worker_count
 
 TIMEOUT = datetime.timedelta(minutes=30)
 """How long a collective waits for a rank that neither answers nor closes its connection."""
@@ -75,7 +75,7 @@ def data_parallel(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[
     :param target: what the spawned ranks run, called as ``target(args, run_dir, name, resume_from, rank,
         rendezvous)`` (default: the rank's share of the training)
     """
-    if (args.workers or 1) == 1:
+    if worker_count(args) == 1:
         yield
         return
     import torch.distributed as dist

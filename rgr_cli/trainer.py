@@ -35,6 +35,7 @@ from .config import (
     stage_label,
     stage_mixes,
     stages_of,
+    worker_count,
 )
 from .errors import CLIError
 from .guards import check_losses, check_model, check_step
@@ -135,8 +136,7 @@ class Trainer:
                  resume_from: tuple[Path, dict[str, Any]] | None = None,
                  on_update: Callable[[dict[str, Any]], None] | None = None, rank: int = 0):
         self.args, self.run_dir, self.name = args, run_dir, name
-        # None (arguments not through parse_train, which picks the count): no other rank was started.
-        self.rank, self.world = rank, args.workers or 1
+        self.rank, self.world = rank, worker_count(args)
         self.on_update = on_update
         self.stages = stages_of(args)
         self.budgets = stage_budgets(args)
