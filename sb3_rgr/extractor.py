@@ -169,6 +169,12 @@ class RGRExtractor(BaseFeaturesExtractor):
                 module.reset_parameters()
         if self.opponent_graph:
             self.predictor.reset_parameters()
+        if self.landmarks:
+            # The fusion layer starts blind to h^l: a new model's actions do not depend on the landmarks, and it
+            # takes them in only as far as their gradient pays, where randomly weighted h^l would be noise the
+            # policy must first learn to ignore (docs/plugin.md, "Learning on simple_tag").
+            with th.no_grad():
+                self.fusion[0].weight[:, -self.hidden_dim :].zero_()
 
     def _landmark_summary(self, observations: dict[str, th.Tensor], h_self: th.Tensor) -> th.Tensor:
         """``h^l`` ``(R, d)`` of the landmark table ``(R, L, F_e)``; zero without a table, as with all landmarks absent.

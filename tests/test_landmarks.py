@@ -411,3 +411,30 @@ if __name__ == "__main__":
     th.save(pack(no_landmark_reference()), REFERENCE)
     _write_old_models()
     th.save(dict(old_model_reference(), machine=machine()), DATA / "old_models_reference.pt")
+
+
+@pytest.mark.parametrize("method", ["cpf-rgr", "transfer"])
+def test_a_new_extractor_starts_blind_to_its_landmarks_and_learns_to_read_them(method):
+    """After :meth:`RGRExtractor.reset_parameters` (what the policy calls) the fusion layer reads ``h^l`` with zero
+    weights: the output is the same with the landmarks present or masked. The landmark branch still learns: the
+    fusion's landmark columns get a gradient at once, the landmark encoder once those columns have moved."""
+    n, m = 4, 2
+    model = build(method, n, m, 3, {})
+    model.reset_parameters()
+    obs = with_landmarks(world(n, m), n, present=th.ones(3, 3))
+    masked = dict(obs, landmarks_mask=th.zeros_like(obs[layout.LANDMARKS_MASK]))
+    assert th.equal(model(obs), model(masked))
+    signs = th.randn(model(obs).shape, generator=th.Generator().manual_seed(1))
+
+    def loss() -> th.Tensor:
+        return (model(obs) * signs).sum()
+
+    loss().backward()
+    assert model.fusion[0].weight.grad[:, -SMALL["hidden_dim"]:].abs().sum() > 0
+    assert model.landmark_attention.encoder[0].weight.grad.abs().sum() == 0
+    with th.no_grad():
+        model.fusion[0].weight.sub_(0.01 * model.fusion[0].weight.grad)
+    assert not th.allclose(model(obs), model(masked))
+    model.zero_grad()
+    loss().backward()
+    assert model.landmark_attention.encoder[0].weight.grad.abs().sum() > 0
