@@ -76,7 +76,9 @@ class RGRExtractor(BaseFeaturesExtractor):
     joining the opponents as sources of the agent graph: an obstacle is neither a target nor a teammate, so it
     must not take attention weight from the opponents or enter the relation graph, the predictions and ``h^r``;
     and a separate summary is exactly zero when no landmark is present, so an observation without the table (or
-    with every landmark masked) gives the model's output with the landmark branch off. Built without them
+    with every landmark masked) gives the model's output with the landmark branch off. :meth:`reset_parameters`
+    zeroes the fusion layer's ``h^l`` columns, so a new policy starts blind to its landmarks and learns to read
+    them. Built without them
     (the default on a space without the table), the extractor has no landmark parameter and computes exactly
     what it did before landmarks existed, whatever the observation holds.
 

@@ -210,9 +210,13 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
     own_critic = None if settings.share_extractor else settings.critic
     critic_slots = {}
     if own_critic == "mlp":
+        # The value function reads no landmarks: on simple_tag the flat critic with the 2 obstacles' slots left
+        # CPF-RGR at 1.54 / 0.28 / 2.00 catches per episode over 3 seeds, without them 1.99 / 1.84 / 2.06, while
+        # the policy's own landmark branch stayed (docs/plugin.md, "Learning on simple_tag").
         critic_slots = dict(
             critic_ally_slots=_capped(n_agents - 1, settings.nearest_allies),
             critic_opponent_slots=_capped(n_opponents, settings.nearest_opponents),
+            critic_landmark_slots=0,
         )
     return dict(
         **critic_slots, hidden_dim=settings.hidden_dim, lstm_dim=settings.lstm_dim, n_heads=settings.n_heads,
