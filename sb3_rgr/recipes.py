@@ -212,7 +212,8 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
     if own_critic == "mlp":
         # The value function reads no landmarks: on simple_tag the flat critic with the 2 obstacles' slots left
         # CPF-RGR at 1.54 / 0.28 / 2.00 catches per episode over 3 seeds, without them 1.99 / 1.84 / 2.06, while
-        # the policy's own landmark branch stayed (docs/plugin.md, "Learning on simple_tag").
+        # the policy's own landmark branch stayed; TRANSFER's 3 seeds fell with it (2.28 / 1.64 / 1.73 -> 0.63 / 2.38 /
+        # 1.13), an open question (docs/plugin.md, "Second pass").
         critic_slots = dict(
             critic_ally_slots=_capped(n_agents - 1, settings.nearest_allies),
             critic_opponent_slots=_capped(n_opponents, settings.nearest_opponents),

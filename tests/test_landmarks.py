@@ -406,12 +406,6 @@ def unpack(packed: dict) -> dict[str, th.Tensor | str]:
     return {**packed["digests"], **tensors}
 
 
-if __name__ == "__main__":
-    DATA.mkdir(exist_ok=True)
-    th.save(pack(no_landmark_reference()), REFERENCE)
-    _write_old_models()
-    th.save(dict(old_model_reference(), machine=machine()), DATA / "old_models_reference.pt")
-
 
 @pytest.mark.parametrize("method", ["cpf-rgr", "transfer"])
 def test_a_new_extractor_starts_blind_to_its_landmarks_and_learns_to_read_them(method):
@@ -455,3 +449,10 @@ def test_the_recipes_policy_reads_the_landmarks_and_its_critic_does_not(method):
     default = RGRPPO("RGRPolicy", env, policy_kwargs={k: v for k, v in kwargs.items() if k != "critic_landmark_slots"},
                      n_steps=8, batch_size=12, n_epochs=1, device="cpu")
     assert default.policy.vf_features_extractor.landmark_slots == 2
+
+
+if __name__ == "__main__":
+    DATA.mkdir(exist_ok=True)
+    th.save(pack(no_landmark_reference()), REFERENCE)
+    _write_old_models()
+    th.save(dict(old_model_reference(), machine=machine()), DATA / "old_models_reference.pt")
