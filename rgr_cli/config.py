@@ -222,7 +222,8 @@ class TrainArgs:
     nearest_allies: int | None = _TUNED.nearest_allies
     """cpf-rgr / transfer: locality: each agent reasons over (relation graph) and hears (communication) only its this
     many nearest teammates, so its cost and its view do not grow with the team (None: every teammate, the paper's
-    form; 4 changes nothing up to teams of 5)."""
+    form; task default: the training scenario's own teammates, 4 on predator-prey and 1 on defender-attacker, which
+    changes nothing at the default 5v2 / 2v3 and keeps a policy's view on bigger teams the size it trained with)."""
     nearest_opponents: int | None = _TUNED.nearest_opponents
     """cpf-rgr / transfer: locality: each agent attends to, relates, predicts and summarises only its this many
     nearest alive opponents (None: every opponent, the paper's form; task default: 2 prey, 3 attackers, which

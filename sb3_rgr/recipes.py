@@ -98,7 +98,8 @@ class Settings:
         mean over the kept opponents; predator-prey's tuned value, :data:`TASK_SETTINGS`)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding to its message
     :param nearest_allies: locality: each agent reasons over and hears only this many nearest teammates
-        (``None``: every teammate, the paper's form); it also caps the MLP critic's teammate slots
+        (``None``: every teammate, the paper's form; defender-attacker's tuned value is 1, :data:`TASK_SETTINGS`);
+        it also caps the MLP critic's teammate slots
     :param nearest_opponents: locality: each agent attends to only this many nearest alive opponents (``None``:
         every opponent); it also caps the MLP critic's opponent slots
     :param max_cycles: episode limit in steps
@@ -146,15 +147,19 @@ TUNED = Settings()
 
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
     "predator-prey": dict(nearest_opponents=2, opponent_summary="mean"),
-    "defender-attacker": {},
+    "defender-attacker": dict(nearest_allies=1),
 }
-"""The settings where a task's tuned value differs from :data:`TUNED`. Predator-prey keeps its 2 nearest prey: at
-5v2 that changes nothing (bit-for-bit the same training), and the 5v2 policies tested unchanged on 10v4 / 15v5 /
-20v6 won more with 2 than with 3 on every seed measured (docs/plugin.md, "Locality"); defender-attacker needs its
-3 attackers at 2v3. Predator-prey summarises its opponents with a mean instead of the LSTM: on 3 of 3 seeds it was
-ahead at 5v2 (97.6 % mean against 95.3) and on 10v4 / 15v5 / 20v6 zero-shot (97.2 / 98.5 / 99.5 against 93.6 / 96.7
-/ 97.9); on defender-attacker the LSTM stays, ahead at 2v3 on 3 of 3 seeds (96.6 against 95.2) with no consistent
-order on bigger teams (README, "The default run")."""
+"""The settings where a task's tuned value differs from :data:`TUNED`. Predator-prey keeps its 2 nearest prey: at 5v2
+that changes nothing (bit-for-bit the same training), and the 5v2 policies tested unchanged on 10v4 / 15v5 / 20v6 won
+more with 2 than with 3 on every seed measured (docs/plugin.md, "Locality"); defender-attacker needs its 3 attackers
+at 2v3. Defender-attacker hears its 1 nearest teammate: at 2v3 that is bit-for-bit the same training (a defender has
+1 teammate), and tested unchanged on bigger teams each agent then sees as many teammates as it trained with; the 2v3
+policies of 3 seeds won more on 3v5 / 5v8 / 7v10 with 1 than with 4 (docs/cli.md, "The locality of the training
+team"). The rule of both tasks: locality = the training scenario's own counts (5v2: 4 teammates, 2 prey; 2v3: 1
+teammate, 3 attackers). Predator-prey summarises its opponents with a mean instead of the LSTM: on 3 of 3 seeds it
+was ahead at 5v2 (97.6 % mean against 95.3) and on 10v4 / 15v5 / 20v6 zero-shot (97.2 / 98.5 / 99.5 against 93.6 /
+96.7 / 97.9); on defender-attacker the LSTM stays, ahead at 2v3 on 3 of 3 seeds (96.6 against 95.2) with no
+consistent order on bigger teams (README, "The default run")."""
 TASK_SPECIFIC: tuple[str, ...] = tuple(sorted({name for overrides in TASK_SETTINGS.values() for name in overrides}))
 """The names of the settings that depend on the task."""
 

@@ -47,7 +47,7 @@ def test_cpu_presets_parse_and_validate(task):
     assert len(budgets) == len(stages) and budgets[0] == train_defaults(task).total_timesteps
     assert all(b % args.n_envs == 0 for b in budgets)
     # The task's own tuned settings, not the paper's form.
-    assert (args.nearest_allies, args.nearest_opponents) == (4, 2 if task == "predator-prey" else 3)
+    assert (args.nearest_allies, args.nearest_opponents) == ((4, 2) if task == "predator-prey" else (1, 3))
     # An explicit option still wins over the preset.
     assert parse_train(["--preset", f"cpu-{task}", "--stage-steps", "64,64,64", "--n-envs", "32"]).args.stage_steps \
         == "64,64,64"

@@ -43,13 +43,15 @@ def test_train_args_defaults_are_the_tuned_settings():
 @pytest.mark.parametrize("argv", [["--task", "defender-attacker"], ["--task=defender-attacker", "--seed", "3"],
                                   ["--method", "transfer", "--task", "defender-attacker"]])
 def test_task_specific_defaults_follow_the_task(argv):
-    """--task picks the task's tuned settings (2 nearest prey and a mean summary; 3 nearest attackers and the
-    LSTM); an explicit option wins."""
-    assert recipes.TASK_SPECIFIC == ("nearest_opponents", "opponent_summary")
+    """--task picks the task's tuned settings (4 nearest teammates, 2 nearest prey and a mean summary; 1 nearest
+    teammate, 3 nearest attackers and the LSTM); an explicit option wins."""
+    assert recipes.TASK_SPECIFIC == ("nearest_allies", "nearest_opponents", "opponent_summary")
     args = parse_train(argv).args
     assert _settings_of(args) == _settings_of(train_defaults("defender-attacker")) == dataclasses.asdict(
         recipes.tuned("defender-attacker"))
     assert (args.nearest_opponents, parse_train([]).args.nearest_opponents) == (3, 2)
+    assert (args.nearest_allies, parse_train([]).args.nearest_allies) == (1, 4)
+    assert parse_train([*argv, "--nearest-allies", "3"]).args.nearest_allies == 3
     assert parse_train([*argv, "--nearest-opponents", "1"]).args.nearest_opponents == 1
     assert parse_train(["--nearest-opponents", "None"]).args.nearest_opponents is None
     assert recipes.get("defender-attacker").settings.nearest_opponents == 3
@@ -59,6 +61,7 @@ def test_task_specific_defaults_follow_the_task(argv):
     assert recipes.Recipe("predator-prey", "cpf-rgr", 5, 2, "individual").settings == recipes.tuned("predator-prey")
     # The paper presets keep the paper's form on either task.
     assert parse_train(["--preset", "paper-defender-attacker"]).args.nearest_opponents is None
+    assert parse_train(["--preset", "paper-defender-attacker"]).args.nearest_allies is None
     assert parse_train(["--preset", "paper-predator-prey", "--task", "defender-attacker"]).args.nearest_opponents \
         is None
     assert parse_train(["--preset", "paper-predator-prey"]).args.opponent_summary == "lstm"
@@ -94,7 +97,7 @@ def test_train_py_builds_the_recipes_model(task, method, monkeypatch):
     if method != "mlp":
         assert lib.policy_kwargs["opponent_graph"] == (method == "cpf-rgr")
         assert (lib.policy_kwargs["critic_ally_slots"], lib.policy_kwargs["critic_opponent_slots"]) == (
-            4, 2 if task == "predator-prey" else 3)
+            (4, 2) if task == "predator-prey" else (1, 3))
     for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef", "vf_coef", "max_grad_norm",
                  "pred_coef", "beta", "intrinsic_sign", "n_envs", "_stats_window_size"):
         assert getattr(cli, name) == getattr(lib, name), name
