@@ -67,6 +67,16 @@ def test_task_specific_defaults_follow_the_task(argv):
     assert parse_train(["--preset", "paper-predator-prey"]).args.opponent_summary == "lstm"
 
 
+@pytest.mark.parametrize("task", recipes.TASKS)
+def test_the_tuned_locality_is_the_training_scenarios_own_team(task):
+    """Each task's locality keeps exactly the teammates and opponents of its default training scenario: it selects
+    nothing there (the default run trains the same model as without it), and a policy tested on a bigger team keeps
+    a view of the size it trained with (docs/cli.md, "The locality of the training team")."""
+    n, m = recipes.DEFAULT_SIZES[task]
+    settings = recipes.tuned(task)
+    assert (settings.nearest_allies, settings.nearest_opponents) == (n - 1, m)
+
+
 @pytest.mark.parametrize("task, method", CASES)
 def test_train_py_builds_the_recipes_model(task, method, monkeypatch):
     """The same RGRPPO, env and learning rates from train.py's defaults and from ``recipes.get``."""
