@@ -7,8 +7,8 @@ random). The obstacles are the layout's landmarks, which the policy reads; ``--n
 observation (the same world, the comparable run without landmarks). SuperSuit turns the adapter into an SB3
 VecEnv, exactly as for any PettingZoo parallel env that follows (or is adapted to) the entity layout. The model
 uses the library's tuned settings (:mod:`sb3_rgr.recipes`: the learning rate held then linear, entropy 0.003, 4
-epochs, an MLP critic for CPF-RGR / TRANSFER that reads the agents but not the landmarks, ...), with the slot
-counts of this team.
+epochs, an MLP critic for CPF-RGR / TRANSFER that reads the agents, and the landmarks for TRANSFER only, ...),
+with the slot counts of this team.
 
 A catch is one adversary touching one good agent at one step, which is what simple_tag pays the adversaries for
 (+10 to every adversary per touching pair, its unshaped reward); the adversaries' return is one adversary's

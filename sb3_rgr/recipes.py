@@ -215,14 +215,14 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
     own_critic = None if settings.share_extractor else settings.critic
     critic_slots = {}
     if own_critic == "mlp":
-        # The value function reads no landmarks: on simple_tag the flat critic with the 2 obstacles' slots left
-        # CPF-RGR at 1.54 / 0.28 / 2.00 catches per episode over 3 seeds, without them 1.99 / 1.84 / 2.06, while
-        # the policy's own landmark branch stayed; TRANSFER's 3 seeds fell with it (2.28 / 1.64 / 1.73 -> 0.63 / 2.38 /
-        # 1.13), an open question (docs/plugin.md, "Second pass").
+        # Measured per method on simple_tag, 3 seeds (docs/plugin.md, "Second pass"): CPF-RGR's value function
+        # reads no landmarks (with the 2 obstacles' slots 1.54 / 0.28 / 2.00 catches per episode, without them
+        # 1.99 / 1.84 / 2.06; its policy keeps its landmark branch), TRANSFER's reads them all (without them 0.63 /
+        # 2.38 / 1.13, with them 2.03 / 1.70 / 2.21). None: every landmark of the space.
         critic_slots = dict(
             critic_ally_slots=_capped(n_agents - 1, settings.nearest_allies),
             critic_opponent_slots=_capped(n_opponents, settings.nearest_opponents),
-            critic_landmark_slots=0,
+            critic_landmark_slots=0 if method == "cpf-rgr" else None,
         )
     return dict(
         **critic_slots, hidden_dim=settings.hidden_dim, lstm_dim=settings.lstm_dim, n_heads=settings.n_heads,

@@ -434,17 +434,17 @@ def test_a_new_extractor_starts_blind_to_its_landmarks_and_learns_to_read_them(m
     assert model.landmark_attention.encoder[0].weight.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("method", ["cpf-rgr", "transfer"])
-def test_the_recipes_policy_reads_the_landmarks_and_its_critic_does_not(method):
-    """The tuned recipe's MLP value function has no landmark slot (the measurement in docs/plugin.md), while the
-    policy's extractor keeps its landmark branch; a model built from the policy's own default still gives the critic
-    the space's landmark slots."""
+@pytest.mark.parametrize("method, critic_slots", [("cpf-rgr", 0), ("transfer", 2)])
+def test_the_recipes_policy_reads_the_landmarks_and_its_critic_as_measured(method, critic_slots):
+    """The tuned recipe's MLP value function has no landmark slot for CPF-RGR and all of them for TRANSFER (the
+    per-method measurement in docs/plugin.md), while the policy's extractor keeps its landmark branch in both; a
+    model built from the policy's own default gives the critic the space's landmark slots."""
     env = supersuit_vec_env(simple_tag_adapter(max_cycles=10), n_envs=2, seed=0)
     kwargs = recipes.policy_kwargs(method, 3, 1)
-    assert kwargs["critic_landmark_slots"] == 0
+    assert kwargs["critic_landmark_slots"] == (0 if method == "cpf-rgr" else None)
     model = RGRPPO("RGRPolicy", env, policy_kwargs=kwargs, n_steps=8, batch_size=12, n_epochs=1, device="cpu")
     assert model.policy.pi_features_extractor.landmarks is True
-    assert model.policy.vf_features_extractor.landmark_slots == 0
+    assert model.policy.vf_features_extractor.landmark_slots == critic_slots
     model.learn(48)
     default = RGRPPO("RGRPolicy", env, policy_kwargs={k: v for k, v in kwargs.items() if k != "critic_landmark_slots"},
                      n_steps=8, batch_size=12, n_epochs=1, device="cpu")
