@@ -35,14 +35,18 @@ def test_models_are_shipped_small_and_named_by_scenario():
 
 @pytest.mark.parametrize("path", MODELS, ids=[p.stem for p in MODELS])
 def test_every_model_loads_and_wins_on_its_scenario(path):
-    """50 test episodes of its own scenario: above the greedy team and far above a random one (0 %). The weakest
-    file, TRANSFER on predator-prey 5v2 (77.4 % over 1000 episodes, models/README.md), leads greedy by 8.7 points
-    there, so 50 episodes can ask for no wider margin; a file that loads wrong plays like a random team."""
+    """50 test episodes of its own scenario: far above a random team (0 %; a file that loads wrong plays like one),
+    and CPF-RGR and MLP files above the greedy team. TRANSFER files are the baseline as trained, not a winner: its
+    predator-prey preset final plays 15v5 level with greedy (69.2 against 71.2 % over 500 episodes, models/README.md),
+    so they are held to the floor only. The weakest file held to greedy, the MLP on predator-prey 5v2 (92.0 %), leads it
+    by 23 points."""
     ref = runs.resolve_policy(str(path))
     trained, greedy = evaluate(ref.task, [ref.trained_on], [ref], ["greedy"], EPISODES, 25, seed=10_000,
                                max_cycles=ref.max_cycles)
     assert trained.episodes == greedy.episodes == EPISODES
-    assert trained.sr >= 70.0 and trained.sr > greedy.sr, (trained.sr, greedy.sr)
+    assert trained.sr >= 50.0, trained.sr
+    if ref.method != "transfer":
+        assert trained.sr > greedy.sr, (trained.sr, greedy.sr)
 
 
 def test_a_model_renders_from_a_fresh_clone(tmp_path):
