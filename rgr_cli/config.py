@@ -211,6 +211,11 @@ class TrainArgs:
     (own weights); transfer: without the opponent graph (cpf-rgr: a TRANSFER-sized critic); mlp: the MLP baseline's
     nearest-first flat rows through one layer (the default: it learned faster per sample than a graph critic in
     3-seed pilots, at 0.6x its compute per update; docs/cli.md)."""
+    critic_view: Literal["policy", "all"] = _TUNED.critic_view
+    """cpf-rgr / transfer with --critic mlp: the value function's slots. policy: the nearest teammates and opponents
+    that the policy's locality keeps (--nearest-allies / --nearest-opponents); all: every teammate and opponent of
+    the stage's scenario. In a curriculum the slots grow with the stages (the new slots start at zero weight, so a
+    stage starts from the value function the last one ended with); the policy's view is not changed."""
     opponent_summary: Literal["lstm", "mean"] = _TUNED.opponent_summary
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first; defender-attacker's default) or mean (a projected mean over the kept alive opponents;
@@ -320,7 +325,7 @@ PRESETS: dict[str, dict] = {
 STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
-    "clock", "reward", "shaping_gamma", "share_extractor", "critic", "opponent_summary",
+    "clock", "reward", "shaping_gamma", "share_extractor", "critic", "critic_view", "opponent_summary",
     "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps", "init_from", "start_stage",
     "workers", "rank_scenarios", "stage_learning_rates",
 )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from sb3_rgr import recipes
 
-from .config import Scenario, TrainArgs, init_model_path, stages_of
+from .config import Scenario, TrainArgs, init_model_path, parse_scenarios, stage_mixes, stages_of
 from .errors import CLIError
 
 EPISODE_WINDOW = recipes.EPISODE_WINDOW
@@ -45,19 +45,30 @@ def settings_of(args: TrainArgs) -> recipes.Settings:
 
 SLOT_KWARGS = ("ally_slots", "opponent_slots", "critic_ally_slots", "critic_opponent_slots")
 """The policy kwargs that fix an input width to the team size a model was first built for."""
+GROWING_SLOTS = ("critic_ally_slots", "critic_opponent_slots")
+"""The slot kwargs that grow with a curriculum's stages: an MLP value function's (the MLP baseline's policy keeps its
+first slots, so its view on every size is the one it first trained with)."""
 
 
-def policy_kwargs(args: TrainArgs, first_stage: Scenario) -> dict:
-    """The size-independent architecture of the method (what ``load_into`` needs to match); the slot counts of
-    the MLP, and of an MLP value extractor, come from the first stage (:func:`sb3_rgr.recipes.policy_kwargs`), or
-    from the ``--init-from`` model, which was built for its own first stage."""
-    kwargs = recipes.policy_kwargs(args.method, first_stage.n_agents, first_stage.n_opponents, settings_of(args))
+def policy_kwargs(args: TrainArgs, stage: int = 0) -> dict:
+    """The size-independent architecture of the method (what ``load_into`` needs to match) in curriculum stage
+    ``stage`` (0-based). The slot counts of the MLP, and of an MLP value extractor, come from the first stage
+    (:func:`sb3_rgr.recipes.policy_kwargs`), or from the ``--init-from`` model, which was built for its own first
+    stage; an MLP value extractor's then grow to the widest scenario of the stages up to ``stage`` (``load_into``
+    widens the last stage's weights)."""
+    first = stages_of(args)[0]
+    settings = settings_of(args)
+    kwargs = recipes.policy_kwargs(args.method, first.n_agents, first.n_opponents, settings)
     init = init_model_path(args)
     if init is not None:
         from sb3_rgr.transfer import saved_policy_kwargs
 
         saved = saved_policy_kwargs(init)
         kwargs.update({k: saved[k] for k in SLOT_KWARGS if k in kwargs and k in saved})
+    for mix in stage_mixes(args)[: stage + 1]:
+        for scenario in (*mix, *parse_scenarios(args.rank_scenarios)):
+            wider = recipes.policy_kwargs(args.method, scenario.n_agents, scenario.n_opponents, settings)
+            kwargs.update({k: max(kwargs[k], wider[k]) for k in GROWING_SLOTS if k in kwargs})
     return kwargs
 
 
@@ -76,16 +87,16 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str):
-    """A fresh RGRPPO for ``env`` with the run's PPO and architecture options."""
+def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str, stage: int = 0):
+    """A fresh RGRPPO for ``env`` with the run's PPO and architecture options in curriculum stage ``stage``."""
     from sb3_rgr import RGRPPO
 
     # The recipe's PPO settings for this stage's team (SB3's episode windows count rows: N per episode); the learning
-    # rate is set per update by the trainer (config.learning_rate_at), the slot counts come from the first stage.
+    # rate is set per update by the trainer (config.learning_rate_at), the slot counts from policy_kwargs.
     return RGRPPO(
         POLICIES[args.method], env, learning_rate=args.learning_rate,
         **recipes.ppo_kwargs(settings_of(args), scenario.n_agents),
-        policy_kwargs=policy_kwargs(args, stages_of(args)[0]), seed=seed, device=device, verbose=0,
+        policy_kwargs=policy_kwargs(args, stage), seed=seed, device=device, verbose=0,
     )
 
 

@@ -242,13 +242,13 @@ class Trainer:
             path = self.resume_from[0]
             try:
                 model = RGRPPO.load(path, env=env, device=self.device) if mine == scenario else \
-                    _load_other_size(path, build_model(local, env, mine, seed, self.device))
+                    _load_other_size(path, build_model(local, env, mine, seed, self.device, s))
             except Exception as exc:  # whatever SB3 / torch raise on a bad archive, name the file
                 raise CheckpointError(path, f"RGRPPO.load failed: {type(exc).__name__}: {exc}") from exc
             model.set_random_seed(seed)
             self._say(f"resumed {label} from {path} at {self.state.steps} env steps")
         else:
-            model = build_model(local, env, mine, seed, self.device)
+            model = build_model(local, env, mine, seed, self.device, s)
             # The other ranks take rank 0's weights below (the stage files are rank 0's to write).
             source = self._stage_path(s - 1) if s > 0 else init_model_path(args)
             if source is not None and self.rank == 0:

@@ -52,13 +52,39 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         if self.ally_slots < 0 or self.opponent_slots < 1 or self.landmark_slots < 0:
             raise ValueError(f"need ally_slots >= 0, opponent_slots >= 1 and landmark_slots >= 0, got {ally_slots}, "
                              f"{opponent_slots}, {landmark_slots}")
-        self_dim = observation_space[layout.SELF].shape[0]
+        self.self_dim = self_dim = observation_space[layout.SELF].shape[0]
         self.entity_dim = observation_space[layout.OPPONENTS].shape[1]
         features = self_dim + (self.ally_slots + self.opponent_slots + self.landmark_slots) * (self.entity_dim + 1)
         super().__init__(observation_space, features_dim=features)
+        self.flat_dim = features
+        """The width of the flat vector."""
 
     def reset_parameters(self) -> None:
         """Nothing to initialise (the MLP on top is SB3's)."""
+
+    def slots(self) -> tuple[int, int, int]:
+        """The teammate, opponent and landmark slot counts."""
+        return self.ally_slots, self.opponent_slots, self.landmark_slots
+
+    def columns_of(self, ally_slots: int, opponent_slots: int, landmark_slots: int) -> th.Tensor:
+        """Where the columns of a flat vector with fewer slots lie in this one: entry ``j`` is the column of this
+        extractor's output that holds column ``j`` of an extractor with the given slot counts (same space).
+
+        A layer that read the smaller vector reads this one unchanged when its weight moves to these columns and
+        the others are zero (:meth:`~sb3_rgr.policies.TeamPolicy.widen_state_dict`): the extra slots hold the
+        next-nearest entities, which the smaller vector left out.
+
+        :raises ValueError: a count above this extractor's
+        """
+        old, new = (ally_slots, opponent_slots, landmark_slots), self.slots()
+        if any(o > n for o, n in zip(old, new)):
+            raise ValueError(f"cannot narrow slots {new} to {old}; only wider")
+        row = self.entity_dim + 1
+        parts, start = [th.arange(self.self_dim)], self.self_dim
+        for kept, total in zip(old, new):
+            parts.append(th.arange(start, start + kept * row))
+            start += total * row
+        return th.cat(parts)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         return self.forward_with_predictions(observations)[0]
@@ -107,9 +133,8 @@ class EntityMLPCriticExtractor(EntityMLPExtractor):
                  opponent_slots: int | None = None, landmark_slots: int | None = None):
         super().__init__(observation_space, ally_slots=ally_slots, opponent_slots=opponent_slots,
                          landmark_slots=landmark_slots)
-        flat_dim = self._features_dim
         self._features_dim = features_dim
-        self.linear = th.nn.Linear(flat_dim, features_dim)
+        self.linear = th.nn.Linear(self.flat_dim, features_dim)
 
     def forward_with_predictions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, None]:
         """

@@ -66,6 +66,17 @@ class TeamPolicy(ActorCriticPolicy):
         them to its ``policy_kwargs`` so that a model saved and rebuilt for another team size keeps them."""
         return {}
 
+    def widen_state_dict(self, state: dict[str, th.Tensor], saved_kwargs: dict[str, Any]) -> dict[str, th.Tensor]:
+        """``state``, saved by a policy built with ``saved_kwargs``, made to fit this one where this one has more
+        slots (a curriculum stage whose value function sees more entities than the last one's); the extra
+        inputs get zero weights, so the widened policy computes what the saved one did. This base class has
+        no slots and returns ``state`` as it is.
+
+        :param state: a policy ``state_dict``
+        :param saved_kwargs: the ``policy_kwargs`` it was saved with
+        """
+        return state
+
     def _build(self, lr_schedule: Schedule) -> None:
         if type(self.action_dist) is CategoricalDistribution:
             # Same action net and values, without torch's slow short-axis softmax (see distributions.py).
@@ -304,6 +315,19 @@ class RGRPolicy(TeamPolicy):
 
     def size_kwargs(self) -> dict[str, Any]:
         return dict(self.critic_slots, landmarks=self.extractor_sizes["landmarks"])
+
+    def widen_state_dict(self, state: dict[str, th.Tensor], saved_kwargs: dict[str, Any]) -> dict[str, th.Tensor]:
+        key = "vf_features_extractor.linear.weight"
+        if self.critic_features != "mlp" or key not in state:
+            return state
+        saved = [saved_kwargs.get(name, mine) for name, mine in self.critic_slots.items()]
+        if saved == list(self.critic_slots.values()):
+            return state
+        critic = self.vf_features_extractor
+        columns = critic.columns_of(*saved)
+        weight = state[key].new_zeros(critic.linear.weight.shape)
+        weight[:, columns.to(weight.device)] = state[key]
+        return {**state, key: weight}
 
     def _build(self, lr_schedule: Schedule) -> None:
         if self.critic_features == "mlp":

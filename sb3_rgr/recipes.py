@@ -94,6 +94,9 @@ class Settings:
     :param share_extractor: one features extractor for the policy and the value function (CPF-RGR / TRANSFER)
     :param critic: the value function's own extractor: ``"mlp"`` (nearest-first flat rows through one layer),
         ``"graph"`` (the policy's architecture) or ``"transfer"`` (without the opponent graph)
+    :param critic_view: the slots of an MLP critic: ``"policy"``, the nearest teammates and opponents the
+        policy's locality keeps; ``"all"``, every teammate and opponent of the training scenario (only the value
+        function, which plays no part at test time; in a curriculum its slots grow with the stages)
     :param opponent_summary: ``"lstm"`` (the paper's, over the opponents nearest first) or ``"mean"`` (a projected
         mean over the kept opponents; predator-prey's tuned value, :data:`TASK_SETTINGS`)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding to its message
@@ -128,6 +131,7 @@ class Settings:
     comm_range: float | None = None
     share_extractor: bool = False
     critic: Literal["graph", "transfer", "mlp"] = "mlp"
+    critic_view: Literal["policy", "all"] = "policy"
     opponent_summary: Literal["lstm", "mean"] = "lstm"
     relation_residual: bool = True
     nearest_allies: int | None = 4
@@ -137,6 +141,7 @@ class Settings:
     def __post_init__(self) -> None:
         _check_choice("lr_schedule", self.lr_schedule, ("constant", "linear"))
         _check_choice("critic", self.critic, ("graph", "transfer", "mlp"))
+        _check_choice("critic_view", self.critic_view, ("policy", "all"))
         _check_choice("opponent_summary", self.opponent_summary, ("lstm", "mean"))
         if not 0.0 <= self.lr_decay_from < 1.0:
             raise ValueError(f"lr_decay_from must be in [0, 1), got {self.lr_decay_from}")
@@ -200,8 +205,9 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
     """The ``policy_kwargs`` of ``method`` trained on ``n_agents`` v ``n_opponents``.
 
     The architecture does not depend on the team size, except the slot counts of the MLP baseline and of an MLP
-    value extractor (the nearest ones that the policy's locality keeps), taken from this training scenario and
-    saved with the model, so a model loaded for another team size keeps its input width.
+    value extractor (the nearest ones that the policy's locality keeps, or all with ``critic_view="all"``), taken
+    from this training scenario and saved with the model, so a model loaded for another team size keeps its input
+    width.
 
     :param method: ``"cpf-rgr"``, ``"transfer"`` or ``"mlp"``
     :param n_agents: team size ``N`` of the training scenario
@@ -219,9 +225,10 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
         # reads no landmarks (with the 2 obstacles' slots 1.54 / 0.28 / 2.00 catches per episode, without them
         # 1.99 / 1.84 / 2.06; its policy keeps its landmark branch), TRANSFER's reads them all (without them 0.63 /
         # 2.38 / 1.13, with them 2.03 / 1.70 / 2.21). None: every landmark of the space.
+        every = settings.critic_view == "all"
         critic_slots = dict(
-            critic_ally_slots=_capped(n_agents - 1, settings.nearest_allies),
-            critic_opponent_slots=_capped(n_opponents, settings.nearest_opponents),
+            critic_ally_slots=_capped(n_agents - 1, None if every else settings.nearest_allies),
+            critic_opponent_slots=_capped(n_opponents, None if every else settings.nearest_opponents),
             critic_landmark_slots=0 if method == "cpf-rgr" else None,
         )
     return dict(

@@ -33,8 +33,12 @@ def load_into(
 ) -> None:
     """Load parameters, unchanged, into ``model`` whatever team size it was built for.
 
+    From a zip, a value function that reads more nearest-first slots than the saved one (an MLP critic built for
+    a bigger curriculum stage) gets the saved weights with zeros for the extra slots
+    (:meth:`~sb3_rgr.policies.TeamPolicy.widen_state_dict`): the loaded model computes what the saved one did.
+
     :param model: the target model (e.g. an ``RGRPPO`` built on the new env)
-    :param source: a model zip saved by SB3, or a policy ``state_dict``
+    :param source: a model zip saved by SB3, or a policy ``state_dict`` (loaded as it is)
     :param include_optimizer: also restore the optimizer state (only from a zip); by default the
         target keeps its fresh optimizer, as a curriculum stage starting from a loaded policy would
     """
@@ -42,9 +46,12 @@ def load_into(
     if isinstance(source, dict):
         policy_state = source
     else:
-        _, params, _ = load_from_zip_file(source, load_data=False, device=model.device)
+        data, params, _ = load_from_zip_file(source, load_data=True, device=model.device)
         policy_state = params["policy"]
         optimizer_state = params.get("policy.optimizer")
+        widen = getattr(model.policy, "widen_state_dict", None)
+        if widen is not None and data is not None:
+            policy_state = widen(policy_state, data.get("policy_kwargs", {}))
     try:
         model.policy.load_state_dict(policy_state, strict=True)
     except RuntimeError as error:

@@ -1,0 +1,92 @@
+"""The value function's view (``critic_view``) and the slots that grow with a curriculum's stages."""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+import envs
+from sb3_rgr import layout, load_into, recipes
+from sb3_rgr.flat import EntityMLPExtractor
+from sb3_rgr.rgr_ppo import RGRPPO
+from tests.test_curriculum import _policy
+from tests.test_landmarks import with_landmarks, world
+from tests.test_train_cli import TINY, train
+
+SMALL = dict(hidden_dim=16, n_hops=1)
+
+
+@pytest.mark.parametrize("n_landmarks", [0, 3])
+def test_a_narrow_flat_vector_sits_in_the_wide_one_at_columns_of(n_landmarks):
+    n, m = 5, 4
+    obs = world(n, m, b=6, seed=3)
+    if n_landmarks:
+        obs = with_landmarks(obs, n, n_landmarks)
+    space = layout.make_space(n, m, n_landmarks=n_landmarks)
+    narrow = EntityMLPExtractor(space, ally_slots=1, opponent_slots=2, landmark_slots=min(n_landmarks, 1))
+    wide = EntityMLPExtractor(space, ally_slots=3, opponent_slots=4)
+    columns = wide.columns_of(*narrow.slots())
+    small, big = narrow(obs), wide(obs)
+    assert columns.shape == (narrow.features_dim,) and len(set(columns.tolist())) == len(columns)
+    assert th.equal(big[:, columns], small)
+    with pytest.raises(ValueError, match="only wider"):
+        narrow.columns_of(*wide.slots())
+
+
+def test_critic_view_all_keeps_every_teammate_and_opponent_of_the_scenario():
+    narrow = recipes.get("defender-attacker", n_agents=3, n_opponents=5).policy_kwargs
+    wide = recipes.get("defender-attacker", n_agents=3, n_opponents=5, critic_view="all").policy_kwargs
+    assert (narrow["critic_ally_slots"], narrow["critic_opponent_slots"]) == (1, 3)
+    assert (wide["critic_ally_slots"], wide["critic_opponent_slots"]) == (2, 5)
+    # The policy's own view does not change.
+    assert {k: v for k, v in wide.items() if "critic" not in k} == {k: v for k, v in narrow.items() if "critic" not in k}
+    # At the default scenario every entity is in view anyway: the same model.
+    assert recipes.get("defender-attacker", critic_view="all").policy_kwargs == recipes.get("defender-attacker").policy_kwargs
+    with pytest.raises(ValueError, match="critic_view"):
+        recipes.get("defender-attacker", critic_view="some")
+
+
+def _model(venv, n_agents: int, n_opponents: int, **settings) -> RGRPPO:
+    recipe = recipes.get("defender-attacker", n_agents=n_agents, n_opponents=n_opponents, **SMALL, **settings)
+    return RGRPPO(recipe.policy, venv, n_steps=2, batch_size=6, policy_kwargs=recipe.policy_kwargs, seed=0,
+                  device="cpu")
+
+
+def test_a_widened_critic_computes_what_the_saved_one_did(tmp_path):
+    venv = envs.make_vec_env("defender-attacker", 2, n_agents=3, n_opponents=5, seed=0)
+    obs = venv.reset()
+    saved = _model(venv, 2, 3)  # built for 2v3: 1 teammate and 3 attackers in its critic's view
+    with th.no_grad():  # a trained critic, not the orthogonal init's
+        for p in saved.policy.parameters():
+            p.add_(0.1 * th.randn_like(p))
+    saved.save(tmp_path / "narrow.zip")
+    wide = _model(venv, 3, 5, critic_view="all")
+    assert wide.policy.critic_slots["critic_ally_slots"] == 2 and wide.policy.critic_slots["critic_opponent_slots"] == 5
+    load_into(wide, tmp_path / "narrow.zip")
+    tensor = saved.policy.obs_to_tensor(obs)[0]
+    with th.no_grad():
+        want, got = saved.policy.predict_values(tensor), wide.policy.predict_values(tensor)
+        th.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        assert th.equal(wide.policy.get_distribution(tensor).distribution.logits,
+                        saved.policy.get_distribution(tensor).distribution.logits)
+        # The new slots are inputs: weights on them change the value.
+        wide.policy.vf_features_extractor.linear.weight.add_(1.0)
+        assert not th.allclose(wide.policy.predict_values(tensor), want)
+
+
+def test_the_critic_grows_with_the_curriculum_stages(tmp_path):
+    """--critic-view all: each stage's MLP critic sees every teammate and attacker of the widest scenario so far;
+    the policy's view stays the locality's."""
+    common = ["--task", "defender-attacker", "--curriculum", "2v3,3v5,2v3", "--stage-steps", "16,16,16", *TINY]
+    slots = {}
+    for view in ("policy", "all"):
+        run = tmp_path / view
+        result = train(*common, "--critic-view", view, "--run-dir", str(run))
+        assert result.returncode == 0, result.stderr
+        slots[view] = [_policy(path)["vf_features_extractor.linear.weight"].shape[1]
+                       for path in sorted((run / "stages").glob("*.zip"))]
+    space = envs.make_vec_env("defender-attacker", 1, seed=0).observation_space
+    row = space[layout.OPPONENTS].shape[1] + 1
+    width = {(a, o): space[layout.SELF].shape[0] + (a + o) * row for a, o in ((1, 3), (2, 5))}
+    assert slots["policy"] == [width[1, 3]] * 3
+    assert slots["all"] == [width[1, 3], width[2, 5], width[2, 5]]
