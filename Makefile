@@ -21,7 +21,7 @@ test: $(VENV)/.installed
 # The reproduction study (docs/RESULTS.md, docs/sweeps.md): 42 trials through the cpu-* curriculum presets, about 29
 # core-hours (15 h on 2 cores). It takes several sittings: stop it any time, run it again and it resumes.
 reproduce: $(VENV)/.installed
-	$(PY) sweep.py --study paper --name paper_presets --results docs/RESULTS.md $$(test -f runs/paper_presets/sweep.json && echo --resume)
+	$(PY) sweep.py --study paper --name paper_presets --results docs/RESULTS.md --archive results/paper_presets $$(test -f runs/paper_presets/sweep.json && echo --resume)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

@@ -4,6 +4,7 @@ search, and bad inputs refused in one line."""
 from __future__ import annotations
 
 import json
+import lzma
 import os
 import shutil
 import signal
@@ -189,10 +190,39 @@ def _section(sections: dict[str, str], prefix: str) -> list[list[str]]:
     return _table_rows(next(v for k, v in sections.items() if k.startswith(prefix)))
 
 
+SMOKE_TRIALS = ["predator-prey__cpf-rgr__3v1-3v2-4v2__0", "predator-prey__cpf-rgr__paper-LSTM__3v1__0",
+                "predator-prey__mlp__3v1-3v2-4v2__0", "predator-prey__transfer__3v1-3v2-4v2__0"]
+
+
+def check_archive(archive: Path, folder: Path) -> None:
+    """Every finished trial's small files are in the archive, the same bytes as in its run folder; no model."""
+    assert sorted(d.name for d in archive.iterdir() if d.is_dir()) == SMOKE_TRIALS
+    assert not list(archive.rglob("*.zip")) and not list(archive.rglob("tb")) and not list(archive.rglob("*.log"))
+    assert {"sweep.json", "wall_s.txt", "references.json"} <= {p.name for p in archive.iterdir()}
+    for name in SMOKE_TRIALS:
+        run, kept = folder / name, archive / name
+        assert sorted(p.name for p in (kept / "eval").iterdir()) == sorted(p.name for p in (run / "eval").iterdir())
+        for path in ("config.json", *(f"eval/{p.name}" for p in (run / "eval").iterdir())):
+            assert (kept / path).read_bytes() == (run / path).read_bytes(), path
+        assert lzma.decompress((kept / "progress.csv.xz").read_bytes()) == (run / "progress.csv").read_bytes()
+        assert json.loads((kept / "trainer_state.json").read_text()) == read_trainer_state(run / "model.zip")
+        assert sum(p.stat().st_size for p in kept.rglob("*") if p.is_file()) < 100_000
+
+
+def _tables(folder: Path, results: Path) -> tuple[str, dict[str, str], list[list[str]]]:
+    """The aggregate's rows, RESULTS.md's sections but the wall time (its sum over sittings grows with every
+    sweep process), and the per-trial wall-time table."""
+    sections = _sections(results.read_text())
+    wall = sections.pop(next(k for k in sections if k.startswith("Wall time")))
+    return (folder / "results.json").read_text(), sections, _table_rows(wall)
+
+
 def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pending_trials(tmp_path):
     results = tmp_path / "RESULTS.md"
-    done = sweep("--study", "smoke", "--seeds", "0", "--cpus", "2", "--root", str(tmp_path), "--name", "study",
-                 "--results", str(results), *SMOKE_TRAIN, timeout=400)
+    archive = tmp_path / "archive"
+    command = ("--study", "smoke", "--seeds", "0", "--cpus", "2", "--root", str(tmp_path), "--name", "study",
+               "--results", str(results), "--archive", str(archive), *SMOKE_TRAIN)
+    done = sweep(*command, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
     folder = tmp_path / "study"
     # Every stage of the tiny curriculum on its own --stage-steps budget, every evaluation written once.
@@ -240,10 +270,27 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
     assert (tmp_path / "RESULTS_predator-prey_curves.png").stat().st_size > 1000
     assert (tmp_path / "RESULTS_predator-prey_generalization.png").stat().st_size > 1000
 
-    # A trial that has not run: its cells say pending, the rest renders as before, without Ray.
-    shutil.rmtree(folder / "predator-prey__mlp__3v1-3v2-4v2__0")
-    again = sweep("--root", str(tmp_path), "--name", "study", "--resume", "--report-only", timeout=120)
+    # The next sitting on a fresh clone: runs/ is gone, the archive was committed. The same command trains nothing
+    # (no model written, nothing logged by train.py) and gives the same tables.
+    check_archive(archive, folder)
+    first = _tables(folder, results)
+    shutil.rmtree(folder)
+    again = sweep(*command, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
+    assert f"archive {archive}: 4 finished trials restored, 0 archived" in again.stdout
+    assert not list(folder.rglob("*.zip")) and not list(folder.rglob("checkpoints"))
+    assert all((folder / f"{name}.log").read_text() == "" for name in SMOKE_TRIALS)
+    assert "4 of 4 trials finished" in results.read_text()
+    assert _tables(folder, results) == first
+
+    # A trial that has not run (nor been archived): its cells say pending, the rest renders as before, without
+    # Ray; --resume on a fresh clone takes the sweep's arguments from the archive.
+    shutil.rmtree(folder)
+    shutil.rmtree(archive / "predator-prey__mlp__3v1-3v2-4v2__0")
+    again = sweep("--root", str(tmp_path), "--name", "study", "--resume", "--report-only", "--archive", str(archive),
+                  timeout=120)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "3 finished trials restored" in again.stdout
     text = results.read_text()
     assert "3 of 4 trials finished" in text
     sections = _sections(text)
@@ -346,3 +393,35 @@ def test_study_report_names_the_learning_rate_schedule():
         "lr 0.001, linearly down to 0"
     assert _lr_words({"learning_rate": 1e-3, "lr_schedule": "linear", "lr_decay_from": 0.5}) == \
         "lr 0.001 for the first 50% of each stage, then linearly down to 0"
+
+
+def test_an_archived_trial_with_other_settings_is_refused_and_nothing_is_restored(tmp_path):
+    import dataclasses
+
+    from rgr_cli import runs
+    from rgr_cli.sweep.config import parse_sweep, point_args
+    from rgr_cli.sweep.study import study_points
+
+    archive = tmp_path / "archive"
+    command = ["--study", "smoke", "--seeds", "0", "--root", str(tmp_path), "--name", "study", "--archive",
+               str(archive), *SMOKE_TRAIN]
+    points = {p.key: p for p in study_points(*parse_sweep(command), tmp_path / "study")}
+    # The curriculum trial as a changed preset would have trained it (another epoch count, one evaluation less);
+    # the transfer trial as the study trains it now.
+    for key, change, evaluations in (("predator-prey__cpf-rgr__3v1-3v2-4v2__0", {"n_epochs": 3}, ("unseen",)),
+                                     ("predator-prey__transfer__3v1-3v2-4v2__0", {}, ())):
+        kept, point = archive / key, points[key]
+        (kept / "eval").mkdir(parents=True)
+        runs.save_config(kept, dataclasses.replace(point_args(point), **change), key)
+        (kept / "trial.json").write_text(json.dumps(
+            {"evaluations": [list(e) for e in point.evaluations if e.name not in evaluations]}))
+        (kept / "eval" / "results.json").write_text("[]")
+        (kept / "trainer_state.json").write_text(json.dumps({"format": 1, "steps": 1024, "elapsed_s": 1.0}))
+    done = sweep(*command, timeout=120)
+    assert done.returncode == 2, done.stderr[-2000:]
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --archive "), done.stderr
+    assert "trial predator-prey__cpf-rgr__3v1-3v2-4v2__0 was trained with other settings" in lines[0]
+    assert "--n-epochs 3 (now 4)" in lines[0] and "evaluations unseen" in lines[0]
+    assert "transfer" not in lines[0]
+    assert not (tmp_path / "study").exists(), "a refused archive must restore nothing"

@@ -35,6 +35,8 @@ from ..errors import CLIError
 SWEEP_FILE = "sweep.json"
 POINTS_FILE = "points.json"
 TUNE_DIR = "tune"
+WALL_FILE = "wall_s.txt"
+REFERENCES_FILE = "references.json"
 # train.py options a trial's grid point sets; the same option among the fixed overrides would contradict it.
 GRID_OPTIONS = ("--method", "--seed", "--run-dir", "--agents", "--opponents", "--task", "--curriculum", "--resume")
 # train.py options a study sets itself: its curricula (the presets) and their budgets.
@@ -106,6 +108,12 @@ class SweepArgs:
     report_only: bool = False
     """With --resume: write the aggregate (and a study's RESULTS.md) from the run folders as they are now, without
     starting Ray or any trial; unfinished trials show as pending."""
+    archive: str | None = None
+    """A folder to commit to git (e.g. results/paper_presets) that keeps every finished trial's small files
+    (config.json, progress.csv compressed, eval/, the trainer state; never a model): a trial whose run folder is gone
+    (a fresh clone) but whose archive is there is restored as finished instead of trained again, and one archived
+    with other train.py settings than its trial's now is refused. With --resume and no ROOT/NAME/sweep.json, the
+    sweep's arguments come from the archive (docs/sweeps.md)."""
 
 
 class Evaluation(NamedTuple):
@@ -191,6 +199,8 @@ def validate_sweep(args: SweepArgs, train_argv: list[str]) -> None:
     _require(not args.resume or args.name is not None, "--resume needs the --name of the sweep to continue")
     _require(args.study_steps is None or args.study_steps >= 1, f"--study-steps must be >= 1, got {args.study_steps}")
     _require(not args.report_only or args.resume, "--report-only writes the tables of an existing sweep: add --resume")
+    _require(not (args.search and args.archive), "--archive keeps a grid's or a study's trials; --search samples "
+             "new configurations every time, so its trials cannot be restored")
     if args.study != "none":
         _require(not args.search, "--study runs a fixed grid; it cannot be combined with --search")
         _require(not scenarios and not args.curriculum, "--study fixes its scenarios; drop --scenarios/--curriculum")
@@ -338,6 +348,7 @@ def _prescan(argv: list[str]) -> argparse.Namespace:
     pre.add_argument("--root", default="runs")
     pre.add_argument("--resume", action="store_true")
     pre.add_argument("--no-resume", dest="resume", action="store_false")
+    pre.add_argument("--archive", default=None)
     known, _ = pre.parse_known_args(argv)
     return known
 
@@ -357,7 +368,11 @@ def parse_sweep(argv: list[str]) -> tuple[SweepArgs, list[str]]:
     saved = None
     defaults = SweepArgs()
     if pre.resume and pre.name and "-h" not in own and "--help" not in own:
-        saved, saved_train = load_sweep((Path(pre.root) / pre.name).resolve())
+        source = (Path(pre.root) / pre.name).resolve()
+        if pre.archive and not (source / SWEEP_FILE).is_file() and (Path(pre.archive) / SWEEP_FILE).is_file():
+            # A fresh clone: runs/ is gone, the archive kept the sweep's arguments (its trials are restored later).
+            source = Path(pre.archive)
+        saved, saved_train = load_sweep(source)
         defaults = dataclasses.replace(saved, resume=True, name=pre.name, root=pre.root)
     args = parse_cli(lambda a: tyro.cli(SweepArgs, args=a, default=defaults, prog="sweep.py"), own)
     if saved is not None:

@@ -15,8 +15,11 @@ from typing import Any
 from ..config import Scenario
 from ..errors import CLIError
 from .config import (
+    REFERENCES_FILE,
     SEARCH_SPACE,
+    SWEEP_FILE,
     TUNE_DIR,
+    WALL_FILE,
     Point,
     SweepArgs,
     grid,
@@ -29,7 +32,6 @@ from .config import (
 )
 from .trial import run_trial
 
-WALL_FILE = "wall_s.txt"
 INSTALL_HINT = 'Ray Tune is not installed; install it with: pip install -e ".[sweep]"'
 
 
@@ -151,11 +153,20 @@ def _search_space():
     return {name: make[kind](*values) for name, (kind, *values) in SEARCH_SPACE.items()}
 
 
+def _archive(args: SweepArgs) -> Path | None:
+    """The ``--archive`` folder as an absolute path (trials run with another working directory)."""
+    return Path(args.archive).resolve() if args.archive else None
+
+
 def _tuner(args: SweepArgs, points: list[Point], root: Path):
     from ray import tune
 
     resources = {"cpu": args.cpus_per_trial, "gpu": args.gpus_per_trial}
-    trainable = tune.with_resources(run_trial, resources)
+    # The archive is a parameter of the trainable, not of the trials' configs: a restored Tune experiment takes the
+    # trainable of this process, so it archives where this command line says.
+    archive = _archive(args)
+    trainable = tune.with_resources(
+        tune.with_parameters(run_trial, archive=None if archive is None else str(archive)), resources)
     tune_dir = root / TUNE_DIR
     if args.resume and tune.Tuner.can_restore(str(tune_dir)):
         print(f"restoring the sweep from {tune_dir}", flush=True)
@@ -231,19 +242,30 @@ def write_tables(args: SweepArgs, train_argv: list[str], points: list[Point], ro
 
 def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     """Run (or resume) the sweep; write its aggregate; return the exit status (1 when a trial failed)."""
+    from .archive import archive_sweep_files, sync_archive
+
     root = sweep_dir(args)
     points = sweep_points(args, train_argv, root)
+    archive = _archive(args)
+    if not args.report_only:
+        require_ray()
+        if not args.resume and (root / TUNE_DIR).exists():
+            raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
+    if archive is not None:
+        sync_archive(points, root, archive)
     if args.report_only:
         write_tables(args, train_argv, points, root, add_wall_time(root, 0.0))
+        if archive is not None:
+            archive_sweep_files(root, archive)
         return 0
-    require_ray()
-    if not args.resume and (root / TUNE_DIR).exists():
-        raise CLIError(f"{root} already holds a sweep; pass --resume to continue it or pick another --name")
     connect(args)
-    if not args.resume:
+    # A sweep resumed from its archive alone (a fresh clone) has no sweep.json or points.json yet.
+    if not args.resume or not (root / SWEEP_FILE).is_file():
         save_sweep(root, args, train_argv)
         if args.study != "none":
             save_points(root, points)
+    if archive is not None:
+        archive_sweep_files(root, archive)
     import ray
 
     start = time.monotonic()
@@ -268,6 +290,8 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
             print("no search trial finished its budget", flush=True)
         return 1 if failed else 0
     write_tables(args, train_argv, points, root, wall)
+    if archive is not None:
+        archive_sweep_files(root, archive)
     return 1 if failed else 0
 
 
@@ -295,7 +319,7 @@ def reference_summaries(points: list[Point], root: Path) -> list[dict[str, Any]]
     from .config import point_args
     from .study_report import study_rows
 
-    cache = root / "references.json"
+    cache = root / REFERENCES_FILE
     stored = json.loads(cache.read_text()) if cache.is_file() else []
     have = {(r["task"], r["scenario"], r["episodes"]) for r in stored}
     trial_args = point_args(points[0])

@@ -16,14 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from .. import runs
-from ..checkpoints import CheckpointError, CheckpointManager, read_trainer_state
+from ..checkpoints import CheckpointManager
 from ..config import METHOD_LABELS, TASK_REWARDS, Scenario
 from ..tables import _markdown, _scenario_key
 from ..trainer import stage_budgets
-from .config import Evaluation, Point, point_args
+from .config import Point, point_args
 from .report import fmt_pm, fmt_sr, mean_row, reference_row, seed_row
 from .study import ABLATIONS, STUDIES, STUDY_METHODS, StudyTask, final_sizes, table_three_cases
-from .trial import TIMING_FILE
+from .trial import TIMING_FILE, missing_evaluations, trainer_state
 
 # The paper's numbers where its (OCR) text has them: (SR %, EL or None); shared/SPEC.md.
 PAPER_TABLE1 = {
@@ -255,15 +255,11 @@ def trial_timing(point: Point) -> dict[str, Any]:
     timing_path = run_dir / runs.EVAL / TIMING_FILE
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
     eval_s = sum(timing.get("evaluations", {}).values())
-    names = ["results", *(Evaluation(*e).name for e in point.evaluations)]
-    done = all((run_dir / runs.EVAL / f"{name}.json").is_file() for name in names)
     info = {"budget": budget, "eval_s": eval_s, "machine": timing.get("machine"), "train_s": None, "steps": 0}
-    try:
-        state = read_trainer_state(run_dir / runs.MODEL) if (run_dir / runs.MODEL).is_file() else None
-    except CheckpointError:
-        state = None
+    state = trainer_state(run_dir)
     if state is not None:
-        return {**info, "status": "done" if done else "evaluating", "train_s": state.get("elapsed_s"),
+        status = "evaluating" if missing_evaluations(run_dir, point.evaluations) else "done"
+        return {**info, "status": status, "train_s": state.get("elapsed_s"),
                 "steps": state.get("steps", budget)}
     checkpoints = CheckpointManager(run_dir / runs.CHECKPOINTS).list()
     if checkpoints:

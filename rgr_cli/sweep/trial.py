@@ -3,7 +3,8 @@
 A trial is idempotent over its run folder: a folder with a finished evaluation is reported and left alone, one
 with a checkpoint is resumed from it (train.py's ``--resume``: the budget still ends exact), an empty one starts.
 So a sweep restarted after any crash, by Tune's restore or from scratch, continues every trial where its own
-files say it stopped.
+files say it stopped. A folder restored from ``--archive`` (:mod:`.archive`) has no model.zip but the trainer state
+as ``trainer_state.json``, and counts as finished the same way.
 """
 
 from __future__ import annotations
@@ -20,17 +21,43 @@ from ..training import TEST_SEED
 from .config import search_flags
 
 LOG_SUFFIX = ".log"
+TRAINER_STATE_FILE = "trainer_state.json"
 
 
 def finished_results(run_dir: Path) -> list[dict[str, Any]] | None:
-    """The evaluation rows of a finished run folder (``None`` when it has not finished)."""
+    """The evaluation rows of a finished run folder, trained here (model.zip) or restored from an archive
+    (``trainer_state.json``); ``None`` when it has not finished."""
     path = run_dir / runs.EVAL / "results.json"
-    if not (run_dir / runs.MODEL).is_file() or not path.is_file():
+    trained = (run_dir / runs.MODEL).is_file() or (run_dir / TRAINER_STATE_FILE).is_file()
+    if not trained or not path.is_file():
         return None
     try:
         return json.loads(path.read_text())
     except ValueError:
         return None
+
+
+def trainer_state(run_dir: Path) -> dict[str, Any] | None:
+    """The trainer state of a trained run (steps, elapsed_s, history): the ``trainer_state.json`` of a folder
+    restored from an archive, else the one inside model.zip; ``None`` when there is neither or it is unreadable."""
+    from ..checkpoints import CheckpointError, read_trainer_state
+
+    restored = run_dir / TRAINER_STATE_FILE
+    try:
+        if restored.is_file():
+            return json.loads(restored.read_text())
+        return read_trainer_state(run_dir / runs.MODEL) if (run_dir / runs.MODEL).is_file() else None
+    except (CheckpointError, ValueError):
+        return None
+
+
+def missing_evaluations(run_dir: Path, evaluations: Sequence[Sequence[Any]]) -> list[str]:
+    """Names of the evaluations (train.py's ``results`` and the study's ``Point.evaluations``) a run folder has not
+    written yet."""
+    from .config import Evaluation
+
+    names = ["results", *(Evaluation(*e).name for e in evaluations)]
+    return [name for name in names if not (run_dir / runs.EVAL / f"{name}.json").is_file()]
 
 
 def trial_argv(config: dict[str, Any], run_dir: Path) -> list[str]:
@@ -66,28 +93,22 @@ def _progress_metrics(update: dict[str, Any]) -> dict[str, Any]:
 
 def _final_metrics(rows: list[dict[str, Any]], run_dir: Path) -> dict[str, Any]:
     trained = rows[0]
-    state = _trainer_state(run_dir)
+    state = trainer_state(run_dir) or {}
     return {"env_steps": state.get("steps"), "updates": state.get("updates"), "success": trained["sr"] / 100,
             "test_sr": trained["sr"], "test_el": trained["el"], "test_mr": trained["mr"], "done": True}
 
 
-def _trainer_state(run_dir: Path) -> dict[str, Any]:
-    from ..checkpoints import CheckpointError, read_trainer_state
-
-    try:
-        return read_trainer_state(run_dir / runs.MODEL) or {}
-    except CheckpointError:
-        return {}
-
-
-def run_trial(config: dict[str, Any]) -> None:
+def run_trial(config: dict[str, Any], archive: str | None = None) -> None:
     """Ray Tune function trainable: train (or resume, or just report) the run of ``config``.
 
     :param config: ``{"point": Point.as_dict(), "hyperparameters": {...}}`` (hyperparameters with --search only)
+    :param archive: absolute path of the sweep's ``--archive``: the finished trial's small files are copied there
+        at once, so a sitting killed later keeps them (None: no archive)
     """
     from ..errors import CLIError
     from ..parsing import parse_train
     from ..training import run_training
+    from .archive import archive_trial
 
     run_dir = trial_run_dir(config)
     argv = trial_argv(config, run_dir)
@@ -106,7 +127,10 @@ def run_trial(config: dict[str, Any]) -> None:
             if status != 0:
                 raise RuntimeError(f"train.py stopped with status {status} for {run_dir}; see its log")
             rows = finished_results(run_dir)
-        run_evaluations(config["point"].get("evaluations", ()), run_dir)
+        evaluations = config["point"].get("evaluations", ())
+        run_evaluations(evaluations, run_dir)
+        if archive is not None:
+            archive_trial(run_dir, evaluations, Path(archive))
     if rows:
         _report(_final_metrics(rows, run_dir))
 
