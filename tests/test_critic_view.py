@@ -39,9 +39,13 @@ def test_critic_view_all_keeps_every_teammate_and_opponent_of_the_scenario():
     assert (narrow["critic_ally_slots"], narrow["critic_opponent_slots"]) == (1, 3)
     assert (wide["critic_ally_slots"], wide["critic_opponent_slots"]) == (2, 5)
     # The policy's own view does not change.
-    assert {k: v for k, v in wide.items() if "critic" not in k} == {k: v for k, v in narrow.items() if "critic" not in k}
+    def policy_side(kwargs: dict) -> dict:
+        return {k: v for k, v in kwargs.items() if "critic" not in k}
+
+    assert policy_side(wide) == policy_side(narrow)
     # At the default scenario every entity is in view anyway: the same model.
-    assert recipes.get("defender-attacker", critic_view="all").policy_kwargs == recipes.get("defender-attacker").policy_kwargs
+    default = recipes.get("defender-attacker").policy_kwargs
+    assert recipes.get("defender-attacker", critic_view="all").policy_kwargs == default
     with pytest.raises(ValueError, match="critic_view"):
         recipes.get("defender-attacker", critic_view="some")
 
