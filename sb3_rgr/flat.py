@@ -66,7 +66,8 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         """The teammate, opponent and landmark slot counts."""
         return self.ally_slots, self.opponent_slots, self.landmark_slots
 
-    def columns_of(self, ally_slots: int, opponent_slots: int, landmark_slots: int) -> th.Tensor:
+    def columns_of(self, ally_slots: int, opponent_slots: int, landmark_slots: int,
+                   device: th.device | str = "cpu") -> th.Tensor:
         """Where the columns of a flat vector with fewer slots lie in this one: entry ``j`` is the column of this
         extractor's output that holds column ``j`` of an extractor with the given slot counts (same space).
 
@@ -74,15 +75,16 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         the others are zero (:meth:`~sb3_rgr.policies.TeamPolicy.widen_state_dict`): the extra slots hold the
         next-nearest entities, which the smaller vector left out.
 
+        :param device: where the index tensor lives (the weight's device)
         :raises ValueError: a count above this extractor's
         """
         old, new = (ally_slots, opponent_slots, landmark_slots), self.slots()
         if any(o > n for o, n in zip(old, new)):
             raise ValueError(f"cannot narrow slots {new} to {old}; only wider")
         row = self.entity_dim + 1
-        parts, start = [th.arange(self.self_dim)], self.self_dim
+        parts, start = [th.arange(self.self_dim, device=device)], self.self_dim
         for kept, total in zip(old, new):
-            parts.append(th.arange(start, start + kept * row))
+            parts.append(th.arange(start, start + kept * row, device=device))
             start += total * row
         return th.cat(parts)
 

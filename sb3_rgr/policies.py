@@ -324,9 +324,11 @@ class RGRPolicy(TeamPolicy):
         if saved == list(self.critic_slots.values()):
             return state
         critic = self.vf_features_extractor
-        columns = critic.columns_of(*saved)
+        columns = critic.columns_of(*saved, device=state[key].device)
+        if state[key].shape != (critic.linear.weight.shape[0], len(columns)):
+            return state  # another architecture: load_state_dict names the mismatch
         weight = state[key].new_zeros(critic.linear.weight.shape)
-        weight[:, columns.to(weight.device)] = state[key]
+        weight[:, columns] = state[key]
         return {**state, key: weight}
 
     def _build(self, lr_schedule: Schedule) -> None:

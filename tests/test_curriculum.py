@@ -26,7 +26,7 @@ from rgr_cli.config import (  # noqa: E402
 from rgr_cli.errors import CLIError  # noqa: E402
 from rgr_cli.parsing import parse_train  # noqa: E402
 from rgr_cli.trainer import stage_budgets  # noqa: E402
-from tests.test_train_cli import TINY, model_data, train, trainer_state  # noqa: E402
+from tests.test_train_cli import TINY, model_data, train, trainer_state, widened_to  # noqa: E402
 
 th.set_num_threads(1)
 
@@ -129,7 +129,8 @@ def test_init_from_fine_tunes_the_first_stage(tmp_path):
     result = train("--agents", "3", "--opponents", "2", "--total-timesteps", "32", "--run-dir", str(tuned),
                    "--init-from", str(source / "model.zip"), "--learning-rate", "1e-6", *TINY)
     assert result.returncode == 0, result.stderr
-    before, after = _policy(source / "model.zip"), _policy(tuned / "model.zip")
+    # The 3v2 run's critic sees 2 + 2 where the 2v1 file's saw 1 + 1: compared with the file widened to it.
+    before, after = widened_to(tuned / "model.zip", source / "model.zip"), _policy(tuned / "model.zip")
     # One update at lr 1e-6 barely moves a weight; a fresh init would be far away.
     assert max((after[k] - before[k]).abs().max().item() for k in before) < 1e-4
     bad = train("--agents", "3", "--opponents", "2", "--total-timesteps", "32", "--run-dir", str(tmp_path / "bad"),

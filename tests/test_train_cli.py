@@ -51,6 +51,16 @@ def model_data(path: Path) -> dict:
     return {"data": data, "policy": params["policy"]}
 
 
+def widened_to(target: Path, source: Path) -> dict:
+    """The policy of the model file ``source`` widened to the slots of ``target``'s (a later curriculum stage, whose
+    MLP critic may see more entities: ``TeamPolicy.widen_state_dict``)."""
+    from sb3_rgr import RGRPPO
+    from sb3_rgr.transfer import saved_policy_kwargs
+
+    policy = RGRPPO.load(target, device="cpu").policy
+    return policy.widen_state_dict(model_data(source)["policy"], saved_policy_kwargs(source))
+
+
 def test_help_lists_every_option():
     result = train("--help")
     assert result.returncode == 0, result.stderr
@@ -110,7 +120,8 @@ def test_curriculum_stage_two_starts_from_stage_one_weights(tmp_path):
                    "--run-dir", str(run), "--seed", "3", *TINY)
     assert result.returncode == 0, result.stderr
     assert f"stage 2/2 3v2: initialised from {run / 'stages' / 'stage1_2v1.zip'}" in result.stdout
-    stage1 = model_data(run / "stages" / "stage1_2v1.zip")["policy"]
+    # The critic's slots grew from 2v1's 1 + 1 to 3v2's 2 + 2; stage 2 started from the widened stage-1 weights.
+    stage1 = widened_to(run / "model.zip", run / "stages" / "stage1_2v1.zip")
     final = model_data(run / "model.zip")
     stage2 = final["policy"]
     assert final["data"]["observation_space"]["allies"].shape == (2, layout.ENTITY_DIM)  # built for 3 agents
@@ -120,7 +131,7 @@ def test_curriculum_stage_two_starts_from_stage_one_weights(tmp_path):
 
     args = TrainArgs(curriculum="2v1,3v2", n_envs=4, n_steps=8, hidden_dim=16, n_hops=1, n_minibatches=2)
     fresh = build_model(args, make_env("predator-prey", Scenario(3, 2), 4, 0, 20), Scenario(3, 2), 1003,
-                        "cpu").policy.state_dict()
+                        "cpu", stage=1).policy.state_dict()
     # Four updates of lr 1e-4 Adam move no weight by more than ~2e-3; a fresh init differs by far more.
     moved = max((stage2[k] - stage1[k]).abs().max().item() for k in stage1)
     apart = max((stage2[k] - fresh[k]).abs().max().item() for k in stage1)
