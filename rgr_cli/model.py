@@ -65,8 +65,9 @@ def policy_kwargs(args: TrainArgs, stage: int = 0) -> dict:
 
         saved = saved_policy_kwargs(init)
         kwargs.update({k: saved[k] for k in SLOT_KWARGS if k in kwargs and k in saved})
+    per_rank = parse_scenarios(args.rank_scenarios)
     for mix in stage_mixes(args)[: stage + 1]:
-        for scenario in (*mix, *parse_scenarios(args.rank_scenarios)):
+        for scenario in (*mix, *per_rank):
             wider = recipes.policy_kwargs(args.method, scenario.n_agents, scenario.n_opponents, settings)
             kwargs.update({k: max(kwargs[k], wider[k]) for k in GROWING_SLOTS if k in kwargs})
     return kwargs
