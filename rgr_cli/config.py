@@ -113,8 +113,8 @@ class TrainArgs:
     width is fixed by the first stage, so a curriculum keeps the first stage's slot counts)."""
     preset: PresetName = "none"
     """paper-*: the paper's settings (curriculum, PPO, 128 envs x 128 steps); cpu-*: curricula sized for a 2-core CPU
-    (the default run, then short fine-tuning stages on bigger teams: predator-prey 5v2 -> 10v4 -> 20v6,
-    defender-attacker 2v3 -> 5v8 -> 7v10). Other options override a preset."""
+    (predator-prey: the default run, then short mixed stages 10v4+5v2 -> 15v5+5v2; defender-attacker: 3v5 with every
+    teammate and attacker in view, then a short 3v5+2v3 stage). Other options override a preset."""
     curriculum: str = ""
     """Comma-separated stages such as 5v2,7v3; each stage starts from the previous stage's weights. A stage written
     5v2+10v4 is mixed: one scenario per --workers process (rank 0 the first), every update averaging the gradients
@@ -300,16 +300,19 @@ PAPER_PPO = dict(
     checkpoint_every=50,
 )
 
-# Curricula sized for a 2-core CPU: the default run, then fine-tuning stages on bigger teams, each a mixed stage that
-# keeps the first stage's size in every update (rank 1 of two workers plays it) at a lower rate, every later stage
-# starting from the one before. Measured (docs/cli.md, "The CPU presets"): one size at a time at the default rate
-# forgot the small teams (defender-attacker 2v3 95.8 -> 84.8 %), the mixed stages at 3e-4 did not. Sizes in between
-# and beyond are tested, not trained.
+# Curricula sized for a 2-core CPU: a first stage at the default budget and rate, then short mixed stages at a lower
+# rate, each from the stage before, in which rank 1 of the two workers keeps playing the task's default size.
+# Measured (docs/cli.md, "The CPU presets"): one size at a time at the default rate forgot the small teams
+# (defender-attacker 2v3 95.8 -> 84.8 %), the mixed stages at 3e-4 did not. Predator-prey starts with the default
+# run; defender-attacker with 3v5 and the locality of that team (2 teammates, 5 attackers), since policies
+# fine-tuned from 2v3 stayed at 89-93 % on 3v5 whatever the stage budget, critic or view, and the 3v5-first pair
+# reached 94-96 % there and 98-99 % at 5v8 on 3 of 3 seeds (docs/cli.md, "The value function's view"). Sizes in
+# between and beyond are tested, not trained.
 CPU_CURRICULA: dict[str, dict[str, str | int]] = {
     "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="1600000,307200,307200",
                           stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
-    "defender-attacker": dict(curriculum="2v3,5v8+2v3,3v5+2v3", stage_steps="2000000,307200,307200",
-                              stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
+    "defender-attacker": dict(curriculum="3v5,3v5+2v3", stage_steps="2000000,307200",
+                              stage_learning_rates="1e-3,3e-4", workers=2, nearest_allies=2, nearest_opponents=5),
 }
 
 PRESETS: dict[str, dict] = {

@@ -36,21 +36,26 @@ def test_cpu_presets_parse_and_validate(task):
     args = parse_train(["--preset", f"cpu-{task}"]).args
     assert args.task == task and args.curriculum == CPU_CURRICULA[task]["curriculum"]
     mixes = stage_mixes(args)
-    first = mixes[0]
-    assert first == (Scenario(*DEFAULT_SIZES[task]),)  # the default run is stage 1
-    # Every later stage trains a bigger team beside the first stage's, one per worker, at a lower rate.
-    assert all(len(mix) == 2 == args.workers and mix[1] == first[0] and mix[0].n_agents > first[0].n_agents
+    first, default = mixes[0], Scenario(*DEFAULT_SIZES[task])
+    # Predator-prey starts with the default run; defender-attacker with 3v5, every teammate and attacker in view
+    # (the locality rule, the training team's own counts), 2v3 coming in its mixed stage.
+    assert first == ((default,) if task == "predator-prey" else (Scenario(3, 5),))
+    # Every later stage trains a team at least stage 1's size beside the default size, one per worker, at a lower
+    # rate.
+    assert all(len(mix) == 2 == args.workers and mix[1] == default and mix[0].n_agents >= first[0].n_agents
                for mix in mixes[1:])
-    assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate, 3e-4, 3e-4]
+    assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate] + [3e-4] * (len(mixes) - 1)
     stages = stages_of(args)
     budgets = stage_budgets(args)
     assert len(budgets) == len(stages) and budgets[0] == train_defaults(task).total_timesteps
     assert all(b % args.n_envs == 0 for b in budgets)
-    # The task's own tuned settings, not the paper's form.
-    assert (args.nearest_allies, args.nearest_opponents) == ((4, 2) if task == "predator-prey" else (1, 3))
+    # The task's own tuned settings but the locality, which follows stage 1's team.
+    locality = (first[0].n_agents - 1, first[0].n_opponents) if task == "defender-attacker" else (4, 2)
+    assert (args.nearest_allies, args.nearest_opponents) == locality
+    assert args.opponent_summary == train_defaults(task).opponent_summary
     # An explicit option still wins over the preset.
-    assert parse_train(["--preset", f"cpu-{task}", "--stage-steps", "64,64,64", "--n-envs", "32"]).args.stage_steps \
-        == "64,64,64"
+    steps = ",".join(["64"] * len(mixes))
+    assert parse_train(["--preset", f"cpu-{task}", "--stage-steps", steps, "--n-envs", "32"]).args.stage_steps == steps
 
 
 @pytest.mark.parametrize("argv, reason", [

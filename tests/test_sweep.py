@@ -301,19 +301,50 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
 
 
 def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
-    from rgr_cli.config import PRESETS, parse_stage_steps, parse_stages, train_defaults
+    import dataclasses
+
+    from rgr_cli.config import (
+        DEFAULT_SIZES,
+        PRESETS,
+        Scenario,
+        parse_stage_steps,
+        parse_stages,
+        stage_label,
+        train_defaults,
+    )
+    from rgr_cli.parsing import parse_train
     from rgr_cli.sweep.config import load_points, parse_sweep, point_args, save_points
-    from rgr_cli.sweep.study import ABLATIONS, study_points
+    from rgr_cli.sweep.study import ABLATIONS, DEFAULT_RUN, STUDIES, study_points
     from rgr_cli.trainer import stage_budgets
 
     args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
     points = study_points(args, train_argv, tmp_path / "paper")
     curricula = [p for p in points if not p.variant]
-    ablations = [p for p in points if p.variant]
-    assert len(points) == 42 and len(curricula) == 18 and len(ablations) == 24
+    defaults = [p for p in points if p.variant == DEFAULT_RUN]
+    ablations = [p for p in points if p.variant and p.variant != DEFAULT_RUN]
+    assert len(points) == 51 and len(curricula) == 18 and len(defaults) == 9 and len(ablations) == 24
     tasks = ("predator-prey", "defender-attacker")
-    assert sorted((p.key.split("__")[0], p.method, p.seed) for p in curricula) == sorted(
-        (t, m, s) for t in tasks for m in ("cpf-rgr", "transfer", "mlp") for s in (0, 1, 2))
+    every = sorted((t, m, s) for t in tasks for m in ("cpf-rgr", "transfer", "mlp") for s in (0, 1, 2))
+    assert sorted((p.key.split("__")[0], p.method, p.seed) for p in curricula) == every
+    # The default run is trained apart exactly where the preset's stage 1 is not it (defender-attacker starts on
+    # 3v5 with every teammate and attacker in view): stage 1 against train.py without options, settings that only
+    # shape the curriculum aside.
+    later = ("preset", "curriculum", "stage_steps", "stage_learning_rates", "total_timesteps", "workers", "agents",
+             "opponents")
+    for spec in STUDIES["paper"]:
+        preset = parse_train(["--preset", spec.preset]).args
+        default = parse_train(["--task", spec.task]).args
+        same = (stage_budgets(preset)[0] == default.total_timesteps
+                and parse_stages(preset.curriculum)[0] == (Scenario(*DEFAULT_SIZES[spec.task]),)
+                and dataclasses.replace(preset, **{f: getattr(default, f) for f in later}) == default)
+        assert spec.default_run_trials == (not same), spec.task
+    assert sorted((p.key.split("__")[0], p.method, p.seed) for p in defaults) == [
+        e for e in every if e[0] == "defender-attacker"]
+    for p in defaults:
+        trial = point_args(p)
+        assert (p.scenario, trial.agents, trial.opponents, trial.curriculum) == ("2v3", 2, 3, "")
+        assert trial.total_timesteps == train_defaults(p.key.split("__")[0]).total_timesteps
+        assert [(e.name, e.scenarios) for e in p.evaluations] == [("zero_shot", "3v5,5v8,7v10")]
     for p in curricula:
         task = p.key.split("__")[0]
         preset = PRESETS[f"cpu-{task}"]
@@ -322,25 +353,31 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
         trial = point_args(p)
         assert trial.workers == 2 and trial.stage_learning_rates == preset["stage_learning_rates"]
         # The stages and budgets are the preset's as it is now, not a copy.
-        assert p.scenario == "-".join(str(mix[0]) for mix in parse_stages(preset["curriculum"]))
+        assert p.scenario == "-".join(map(stage_label, parse_stages(preset["curriculum"])))
         assert stage_budgets(trial) == parse_stage_steps(preset["stage_steps"])
         evaluations = {e.name: e for e in p.evaluations}
-        assert evaluations["zero_shot"].stage == 1 and evaluations["final"].stage == 3
-        sizes = ("5v2,10v4,15v5,20v6" if task == "predator-prey" else "2v3,3v5,5v8,7v10")
-        assert evaluations["zero_shot"].scenarios == sizes and evaluations["zero_shot"].max_episodes is None
+        assert evaluations["final"].stage == len(stage_budgets(trial))
         assert evaluations["unseen"].max_episodes == evaluations["generalize"].max_episodes == 500
-        stages = set(p.scenario.split("-"))
-        assert not stages & set(evaluations["unseen"].scenarios.split(","))
+        trained = {size for label in p.scenario.split("-") for size in label.split("+")}
+        assert not trained & set(evaluations["unseen"].scenarios.split(","))
+        # Every trained size but the last stage's own (train.py's evaluation) and every Table I size, in full.
+        sizes = ("5v2,10v4,15v5,20v6" if task == "predator-prey" else "2v3,3v5,5v8,7v10").split(",")
+        assert set(evaluations["final"].scenarios.split(",")) == (trained | set(sizes)) - {p.scenario.split("-")[-1]
+                                                                                             .split("+")[0]}
         if task == "defender-attacker":
+            assert "zero_shot" not in evaluations  # the default-run trials take it
             assert {"2v4", "5v9"} <= set(evaluations["generalize"].scenarios.split(","))
+        else:
+            assert evaluations["zero_shot"].stage == 1
+            assert evaluations["zero_shot"].scenarios == ",".join(sizes)
+            assert evaluations["zero_shot"].max_episodes is None
     for p in ablations:
         task = p.key.split("__")[0]
         trial = point_args(p)
-        first = parse_stages(PRESETS[f"cpu-{task}"]["curriculum"])[0][0]
+        first = Scenario(*DEFAULT_SIZES[task])
         assert (trial.agents, trial.opponents, trial.curriculum) == (first.n_agents, first.n_opponents, "")
-        # train.py's default budget, which is the preset's stage 1 (the default run).
-        assert trial.total_timesteps == train_defaults(task).total_timesteps == stage_budgets(point_args(
-            next(c for c in curricula if c.key.startswith(task))))[0]
+        # train.py's default budget: the default run's, which they compare with.
+        assert trial.total_timesteps == train_defaults(task).total_timesteps
         assert dict(ABLATIONS)[p.variant] == p.command[:len(dict(ABLATIONS)[p.variant])]
         assert [e.name for e in p.evaluations] == ["zero_shot"]
         # Every ablation changes the task's default (the summary one swaps the summary the task trains with).
@@ -372,7 +409,7 @@ def test_study_report_renders_before_any_trial_has_finished(tmp_path):
     out = write_study(points, {}, tmp_path / "RESULTS.md", "python sweep.py --study paper", "paper", [0, 1, 2],
                       0.0, "this machine")
     text = out.read_text()
-    assert "0 of 42 trials finished" in text and "No trial has finished yet." in text
+    assert "0 of 51 trials finished" in text and "No trial has finished yet." in text
     sections = _sections(text)
     table_one = _section(sections, "Table I: predator-prey")
     assert [r[0] for r in table_one if r[0]] == ["5v2 (trained)", "10v4 (trained)", "15v5 (trained)",
@@ -382,7 +419,59 @@ def test_study_report_renders_before_any_trial_has_finished(tmp_path):
     assert all(r[4] == "pending" for r in table_one)
     table_three = _section(sections, "Table III: defender-attacker")
     assert ["", "5v9", "pending", "pending", "pending", "pending", "95.8 / 93.3"] in table_three
-    assert len(_section(sections, "Wall time")) == 42
+    assert len(_section(sections, "Wall time")) == 51
+    # The defender-attacker zero-shot rows are the default-run trials' (the preset starts on 3v5).
+    assert [r[0] for r in _section(sections, "Zero-shot: defender-attacker")][:3] == [
+        "CPF-RGR, default run", "TRANSFER, default run", "MLP, default run"]
+    assert [r[0] for r in _section(sections, "Zero-shot: predator-prey")][:3] == ["CPF-RGR", "TRANSFER", "MLP"]
+    across = _section(sections, "One policy for every size: defender-attacker")
+    assert [r for r in across if r][0][0] == "CPF-RGR"
+
+
+def test_study_report_takes_the_defender_attacker_zero_shot_and_ablations_from_the_default_run_trials(tmp_path):
+    from rgr_cli import runs
+    from rgr_cli.sweep.config import parse_sweep
+    from rgr_cli.sweep.study import DEFAULT_RUN, study_points
+    from rgr_cli.sweep.study_report import write_study
+
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
+    points = [p for p in study_points(args, train_argv, tmp_path / "paper") if p.key.startswith("defender")]
+
+    def write(point, name, scenarios, sr):
+        rows = [{"task": "defender-attacker", "scenario": s, "method": point.method, "policy": point.label,
+                 "episodes": 1000, "mr": 1.0, "mr_ci": 0.1, "sr": sr, "sr_low": sr - 1, "sr_high": sr + 1, "el": 30.0,
+                 "el_ci": 1.0} for s in scenarios]
+        folder = Path(point.run_dir) / runs.EVAL
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{name}.json").write_text(json.dumps(rows))
+
+    # A curriculum trial's final model plays 2v3 at 50 %, the default run (its own trial) 90 %: the zero-shot
+    # table and the ablations' reference must show the default run's, Table I the curriculum's.
+    for p in points:
+        if p.variant == DEFAULT_RUN:
+            write(p, "results", ["2v3"], 90.0 + p.seed)
+            write(p, "zero_shot", ["3v5", "5v8", "7v10"], 80.0)
+        elif p.variant:
+            write(p, "results", ["2v3"], 70.0)
+        else:
+            write(p, "results", ["3v5"], 60.0)
+            write(p, "final", ["2v3", "5v8", "7v10"], 50.0)
+    text = write_study(points, {}, tmp_path / "RESULTS.md", "python sweep.py --study paper", "paper", [0, 1, 2],
+                       0.0, "this machine").read_text()
+    sections = _sections(text)
+    zero_shot = {r[0]: r[1:] for r in _section(sections, "Zero-shot: defender-attacker, the 2v3 models")}
+    assert zero_shot["CPF-RGR, default run"][0].startswith("91.0") and "seeds 90.0 / 91.0 / 92.0" in \
+        zero_shot["CPF-RGR, default run"][0]
+    assert zero_shot["MLP, default run"][1].startswith("80.0")
+    ablations = {r[0]: r for r in _section(sections, "Ablations: defender-attacker 2v3")}
+    assert ablations["full CPF-RGR (the default run)"][1] == "90.0, 91.0, 92.0"
+    assert ablations["no intrinsic reward"][4] == "-21.0"
+    table_one = _section(sections, "Table I: defender-attacker")
+    assert [r[4] for r in table_one if r[1] == "CPF-RGR" and r[2] == "0"][:2] == ["50.0 [49.0, 51.0]",
+                                                                                "60.0 [59.0, 61.0]"]
+    # 2v3 is trained (rank 1 of the mixed stage), 10v15 is not.
+    assert "2v3 (trained)" in text and "10v15 (beyond)" in text
+    assert "CPF-RGR's 2v3 model is at or above the MLP's on 9 of 9 (seed, size) pairs" in text
 
 
 def test_study_report_names_the_learning_rate_schedule():

@@ -3,18 +3,21 @@ and across-size checks of issue 20, the ablations the paper never ran, and the e
 training.
 
 Per task, every method (CPF-RGR, TRANSFER, MLP) and seed trains the task's CPU curriculum preset
-(``train.py --preset cpu-predator-prey`` / ``cpu-defender-attacker``: the default run, then short stages on bigger
+(``train.py --preset cpu-predator-prey`` / ``cpu-defender-attacker``: a first stage, then short stages on bigger
 teams, every stage from the one before). Its stages and budgets are read from :data:`rgr_cli.config.PRESETS` when the
-study is built, never copied here. After training, each trial tests
+study is built, never copied here. The zero-shot table and the ablations refer to train.py's default run on the task
+(5v2 / 2v3): the curriculum's stage 1 where the preset starts with it (predator-prey), else trials of their own
+(defender-attacker, whose preset starts on 3v5: :attr:`StudyTask.default_run_trials`). After training, each trial
+tests
 
-- its stage-1 model (= the default run) on every Table I size of the task: the zero-shot table;
+- its stage-1 model on every Table I size of the task (the default-run models: the zero-shot table);
 - its final model on every Table I size (Table I; the last stage is train.py's own evaluation) and on sizes between
   and beyond that no stage trains on: one policy for every size;
 - its final model on fewer and more opponents and agents around every stage and every training scenario of the
   paper's Table III (:func:`rgr_cli.evaluation.generalization_scenarios`): Table III / Fig. 4.
 
-The ablations of CPF-RGR train on the first stage's scenario alone with train.py's default budget (= stage 1 of the
-preset), so they compare with the stage-1 models of the full methods, and they take the zero-shot test too.
+The ablations of CPF-RGR train on the default run's scenario with train.py's default budget, so they compare with the
+default-run models of the full methods, and they take the zero-shot test too.
 ``smoke`` is the same study on a tiny three-stage curriculum, for the test suite.
 """
 
@@ -24,7 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import Scenario, TrainArgs, stage_mixes, stages_of
+from ..config import DEFAULT_SIZES, Scenario, TrainArgs, stage_label, stage_mixes
 from ..evaluation import generalization_scenarios
 from .config import Evaluation, Point, SweepArgs, make_point
 
@@ -41,6 +44,8 @@ ABLATIONS = (
 # Scenarios off the paper's Table I sizes are tested on at most this many episodes (the training scenarios and the
 # Table I sizes get the run's --eval-episodes, 1000 by default): it halves the cost of the widest evaluations.
 OFF_TABLE_EPISODES = 500
+# The variant name of the default-run trials a study trains beside a curriculum that does not start with it.
+DEFAULT_RUN = "default run"
 # The paper's Table III cases: a policy trained on the first scenario, tested on the second (shared/SPEC.md).
 PAPER_GENERALIZATION_CASES = {"defender-attacker": (("2v3", "2v4"), ("5v8", "5v9"))}
 
@@ -69,6 +74,14 @@ class StudyTask:
     """``(size, SR %)`` the stage-1 CPF-RGR model must reach unchanged on every seed (the report counts them)."""
     final_targets: tuple[tuple[str, float], ...] = ()
     """``(size, SR %)`` the final CPF-RGR model must reach on every seed."""
+    default_run_trials: bool = False
+    """The curriculum's stage 1 is not train.py's default run on the task (another scenario or settings), so every
+    method and seed also trains the default run (variant :data:`DEFAULT_RUN`): the zero-shot table's models and the
+    ablations' reference. False: the stage-1 models are the default runs."""
+
+    def default_scenario(self, stages: Sequence[Scenario]) -> Scenario:
+        """The scenario of the default-run models and the ablations: the task's default size, or stage 1's."""
+        return Scenario(*DEFAULT_SIZES[self.task]) if self.default_run_trials else stages[0]
 
     def ablation_variants(self) -> list[tuple[str, tuple[str, ...]]]:
         """The chosen :data:`ABLATIONS`, less those that equal the task's default (the summary it already uses)."""
@@ -94,8 +107,9 @@ class StudyTask:
 
         return parse_train([*argv, "--task", self.task]).args
 
-    def stages(self, argv: Sequence[str]) -> list[Scenario]:
-        return stages_of(self._args(argv))
+    def stages(self, argv: Sequence[str]) -> list[tuple[Scenario, ...]]:
+        """The scenarios of every stage (a mixed stage's, rank 0's first)."""
+        return stage_mixes(self._args(argv))
 
     def ablation_argv(self, first: Scenario, study_steps: int | None) -> list[str]:
         steps = study_steps if study_steps is not None else self.ablation_steps
@@ -110,7 +124,7 @@ STUDIES: dict[str, tuple[StudyTask, ...]] = {
                   preset="cpu-predator-prey", zero_shot_targets=(("10v4", 95.0), ("15v5", 97.0), ("20v6", 97.0)),
                   final_targets=(("5v2", 96.0), ("10v4", 97.0), ("15v5", 99.0), ("20v6", 99.0))),
         StudyTask("defender-attacker", table_one=("2v3", "3v5", "5v8", "7v10"), unseen=("4v6", "6v9", "10v15"),
-                  preset="cpu-defender-attacker",
+                  preset="cpu-defender-attacker", default_run_trials=True,
                   final_targets=(("2v3", 95.0), ("3v5", 97.0), ("5v8", 97.0), ("7v10", 97.0))),
     ),
     # Three stages with unequal --stage-steps (as the CPU presets), every evaluation of the paper study, a few
@@ -138,31 +152,40 @@ def table_three_cases(task: str, stages: Sequence[Scenario]) -> dict[str, list[s
     return cases
 
 
-def final_sizes(spec: StudyTask, stages: Sequence[Scenario]) -> list[str]:
-    """The sizes the final policy is tested on: Table I's, every stage's, then the between / beyond ones no stage
-    trains on."""
-    trained = [str(s) for s in stages]
+def trained_sizes(stage_labels: Sequence[str]) -> list[str]:
+    """Every scenario a curriculum trains on, in order, once each: ``["3v5", "3v5+2v3"]`` -> ``["3v5", "2v3"]``."""
+    return list(dict.fromkeys(size for label in stage_labels for size in label.split("+")))
+
+
+def final_sizes(spec: StudyTask, trained: Sequence[Scenario | str]) -> list[str]:
+    """The sizes the final policy is tested on: Table I's, every trained one, then the between / beyond ones no
+    stage trains on."""
+    trained = [str(s) for s in trained]
     return list(dict.fromkeys([*spec.table_one, *trained, *(s for s in spec.unseen if s not in trained)]))
 
 
-def curriculum_evaluations(spec: StudyTask, stages: Sequence[Scenario]) -> tuple[Evaluation, ...]:
+def curriculum_evaluations(spec: StudyTask, mixes: Sequence[tuple[Scenario, ...]]) -> tuple[Evaluation, ...]:
     """What a curriculum trial tests after training (the last stage's own scenario is train.py's evaluation)."""
-    last, covered = len(stages), {str(stages[-1])}
+    last, covered = len(mixes), {str(mixes[-1][0])}
+    trained = [Scenario.parse(s) for s in trained_sizes([stage_label(mix) for mix in mixes])]
     # The training scenarios and the Table I sizes get the run's full --eval-episodes.
-    full = [s for s in dict.fromkeys([*spec.table_one, *map(str, stages)]) if s not in covered]
-    unseen = [s for s in final_sizes(spec, stages) if s not in full and s not in covered]
+    full = [s for s in dict.fromkeys([*spec.table_one, *map(str, trained)]) if s not in covered]
+    unseen = [s for s in final_sizes(spec, trained) if s not in full and s not in covered]
     covered |= {*full, *unseen}
-    around = [t for tests in table_three_cases(spec.task, stages).values() for t in tests if t not in covered]
-    evaluations = [Evaluation("zero_shot", 1, _join(spec.table_one)),
+    around = [t for tests in table_three_cases(spec.task, trained).values() for t in tests if t not in covered]
+    # Without default-run trials of its own, the task's zero-shot table tests the stage-1 models.
+    zero_shot = [] if spec.default_run_trials else [Evaluation("zero_shot", 1, _join(spec.table_one))]
+    evaluations = [*zero_shot,
                    Evaluation("final", last, _join(full)),
                    Evaluation("unseen", last, _join(unseen), OFF_TABLE_EPISODES),
                    Evaluation("generalize", last, _join(dict.fromkeys(around)), OFF_TABLE_EPISODES)]
     return tuple(e for e in evaluations if e.scenarios)
 
 
-def ablation_evaluations(spec: StudyTask, first: Scenario) -> tuple[Evaluation, ...]:
-    """An ablation's zero-shot test: its model on the Table I sizes but its own (train.py's evaluation)."""
-    sizes = [s for s in spec.table_one if s != str(first)]
+def ablation_evaluations(spec: StudyTask, trained: Scenario) -> tuple[Evaluation, ...]:
+    """The zero-shot test of an ablation or a default-run trial: its model on the Table I sizes but its own
+    (train.py's evaluation)."""
+    sizes = [s for s in spec.table_one if s != str(trained)]
     return (Evaluation("zero_shot", 1, _join(sizes)),) if sizes else ()
 
 
@@ -171,17 +194,20 @@ def study_points(args: SweepArgs, train_argv: Sequence[str], root: Path) -> list
     points = []
     for spec in STUDIES[args.study]:
         size = spec.curriculum_argv(args.study_steps)
-        stages = spec.stages(size)
-        label = "-".join(map(str, stages))
-        evaluations = curriculum_evaluations(spec, stages)
+        mixes = spec.stages(size)
+        label = "-".join(map(stage_label, mixes))
+        evaluations = curriculum_evaluations(spec, mixes)
         for method in STUDY_METHODS:
             for seed in args.seeds:
                 points.append(make_point(args, train_argv, root, spec.task, method, seed, label, size,
                                          evaluations=evaluations))
-        single = spec.ablation_argv(stages[0], args.study_steps)
-        for variant, variant_argv in spec.ablation_variants():
+        default = spec.default_scenario([mix[0] for mix in mixes])
+        single = spec.ablation_argv(default, args.study_steps)
+        singles = [(method, DEFAULT_RUN, ()) for method in STUDY_METHODS] if spec.default_run_trials else []
+        singles += [("cpf-rgr", variant, variant_argv) for variant, variant_argv in spec.ablation_variants()]
+        for method, variant, variant_argv in singles:
             for seed in args.seeds:
-                points.append(make_point(args, train_argv, root, spec.task, "cpf-rgr", seed, str(stages[0]), single,
+                points.append(make_point(args, train_argv, root, spec.task, method, seed, str(default), single,
                                          variant=variant, variant_argv=variant_argv,
-                                         evaluations=ablation_evaluations(spec, stages[0])))
+                                         evaluations=ablation_evaluations(spec, default)))
     return points

@@ -22,7 +22,16 @@ from ..tables import _markdown, _scenario_key
 from ..trainer import stage_budgets
 from .config import Point, point_args
 from .report import fmt_pm, fmt_sr, mean_row, reference_row, seed_row
-from .study import ABLATIONS, STUDIES, STUDY_METHODS, StudyTask, final_sizes, table_three_cases
+from .study import (
+    ABLATIONS,
+    DEFAULT_RUN,
+    STUDIES,
+    STUDY_METHODS,
+    StudyTask,
+    final_sizes,
+    table_three_cases,
+    trained_sizes,
+)
 from .trial import TIMING_FILE, missing_evaluations, trainer_state
 
 # The paper's numbers where its (OCR) text has them: (SR %, EL or None); shared/SPEC.md.
@@ -215,7 +224,18 @@ def table_three(task: str, cases: dict[str, list[str]], stages: Sequence[str], r
     return _markdown(header, body)
 
 
-FULL = "full CPF-RGR (stage-1 model of the curriculum trials)"
+FULL = "full CPF-RGR (the default run)"
+
+
+def default_label(spec: StudyTask, method: str) -> str:
+    """The row label of a method's default-run models: its curriculum trials' (their stage-1 models) or, where the
+    study trains the default run apart, that variant's."""
+    return f"{METHOD_LABELS[method]}, {DEFAULT_RUN}" if spec.default_run_trials else METHOD_LABELS[method]
+
+
+def default_size(spec: StudyTask, stages: Sequence[str]) -> str:
+    """The scenario of the default-run models and the ablations (``stages``: the curriculum's stage labels)."""
+    return str(spec.default_scenario([Scenario.parse(label.split("+")[0]) for label in stages]))
 
 
 def study_variants(points: Sequence[Point], task: str) -> list[str]:
@@ -224,14 +244,16 @@ def study_variants(points: Sequence[Point], task: str) -> list[str]:
     return [name for name, _ in ABLATIONS if name in trained]
 
 
-def ablation_table(task: str, scenario: str, points: Sequence[Point], rows: Rows) -> tuple[str, list[tuple[str, dict]]]:
-    """The ablations on the first stage's scenario beside the stage-1 models of CPF-RGR and TRANSFER."""
+def ablation_table(spec: StudyTask, scenario: str, points: Sequence[Point],
+                   rows: Rows) -> tuple[str, list[tuple[str, dict]]]:
+    """The ablations on the default run's scenario beside the default-run models of CPF-RGR and TRANSFER."""
+    task, full_label = spec.task, default_label(spec, "cpf-rgr")
     header = ["Variant (CPF-RGR unless named)", "SR % per seed", "SR % mean of seeds [95% CI]", "EL mean",
               "SR - full CPF-RGR (points)"]
-    full = _seeds(rows, task, METHOD_LABELS["cpf-rgr"], "stage1", scenario)
+    full = _seeds(rows, task, full_label, "stage1", scenario)
     full_mean = mean_row(full) if full else None
-    entries = [(FULL, METHOD_LABELS["cpf-rgr"]),
-               ("no opponent graph (= TRANSFER, stage-1 model)", METHOD_LABELS["transfer"]),
+    entries = [(FULL, full_label),
+               ("no opponent graph (= TRANSFER, the default run)", default_label(spec, "transfer")),
                *[(v, f"{METHOD_LABELS['cpf-rgr']}, {v}") for v in study_variants(points, task)]]
     body, means = [], []
     for name, label in entries:
@@ -242,7 +264,7 @@ def ablation_table(task: str, scenario: str, points: Sequence[Point], rows: Rows
             continue
         m = mean_row(seeds)
         means.append((name, m))
-        delta = "" if full_mean is None or label == METHOD_LABELS["cpf-rgr"] else f"{m['sr'] - full_mean['sr']:+.1f}"
+        delta = "" if full_mean is None or label == full_label else f"{m['sr'] - full_mean['sr']:+.1f}"
         by_seed = {r["seed"]: f"{r['sr']:.1f}" for r in seeds}
         body.append([name, ", ".join(by_seed.get(s, PENDING) for s in expected), fmt_sr(m), f"{m['el']:.1f}", delta])
     return _markdown(header, body), means
@@ -323,9 +345,10 @@ def _seed_wins(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> str:
     return f"{sum(x > y for x, y in pairs)} of {len(pairs)} seeds"
 
 
-def target_bullets(task: str, what: str, targets: dict[str, float], model: str, rows: Rows) -> list[str]:
-    """Issue 20's per-seed targets of CPF-RGR: how many finished seeds meet each, with their SRs."""
-    label = METHOD_LABELS["cpf-rgr"]
+def target_bullets(task: str, what: str, targets: dict[str, float], model: str, rows: Rows,
+                   label: str = METHOD_LABELS["cpf-rgr"]) -> list[str]:
+    """Issue 20's per-seed targets of CPF-RGR (the rows of ``label``): how many finished seeds meet each, with their
+    SRs."""
     parts = []
     for scenario, target in targets.items():
         seeds = _seeds(rows, task, label, model, scenario)
@@ -344,23 +367,24 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
     bullets = []
     cpf, transfer, mlp = (METHOD_LABELS[m] for m in STUDY_METHODS)
     for task, spec in specs.items():
-        first = stages[task][0]
+        first, trained = default_size(spec, stages[task]), trained_sizes(stages[task])
+        cpf_default, mlp_default = default_label(spec, "cpf-rgr"), default_label(spec, "mlp")
         bullets += target_bullets(task, f"zero-shot (the {first} model unchanged)", dict(spec.zero_shot_targets),
-                                  "stage1", rows)
+                                  "stage1", rows, cpf_default)
         bigger = [s for s in spec.table_one if s != first]
-        pairs = [pair for s in bigger for pair in _seed_pairs(_seeds(rows, task, cpf, "stage1", s),
-                                                               _seeds(rows, task, mlp, "stage1", s))]
+        pairs = [pair for s in bigger for pair in _seed_pairs(_seeds(rows, task, cpf_default, "stage1", s),
+                                                               _seeds(rows, task, mlp_default, "stage1", s))]
         if pairs:
-            bullets.append(f"{task} zero-shot against the MLP method on {', '.join(bigger)}: CPF-RGR's stage-1 model "
+            bullets.append(f"{task} zero-shot against the MLP method on {', '.join(bigger)}: CPF-RGR's {first} model "
                            f"is at or above the MLP's on {sum(x >= y for x, y in pairs)} of {len(pairs)} "
                            "(seed, size) pairs.")
         for other_summary in (f"{cpf}, {name}" for name, argv in ABLATIONS if "--opponent-summary" in argv):
             for s in bigger:
-                a, b = _seeds(rows, task, other_summary, "stage1", s), _seeds(rows, task, cpf, "stage1", s)
+                a, b = _seeds(rows, task, other_summary, "stage1", s), _seeds(rows, task, cpf_default, "stage1", s)
                 if a and b:
                     bullets.append(f"{task} {s} zero-shot: {_compare(mean_row(a), mean_row(b))}.")
         bullets += target_bullets(task, "final policy", dict(spec.final_targets), "final", rows)
-        unseen = [s for s in final_sizes(spec, stages[task]) if size_kind(s, stages[task]) != "trained"
+        unseen = [s for s in final_sizes(spec, trained) if size_kind(s, trained) != "trained"
                   and s not in spec.table_one]
         seeds = [(s, r["sr"]) for s in unseen for r in _seeds(rows, task, cpf, "final", s)]
         if seeds:
@@ -493,7 +517,7 @@ def _curves(task: str, points: Sequence[Point], out: Path) -> str:
     groups: dict[str, dict[str, list[Path]]] = {}
     for p in points:
         if task_of(p) == task and (Path(p.run_dir) / runs.PROGRESS).is_file():
-            panel = f"{task}: ablations ({p.scenario})" if p.variant else f"{task}: curriculum {p.scenario}"
+            panel = f"{task}: single runs ({p.scenario})" if p.variant else f"{task}: curriculum {p.scenario}"
             groups.setdefault(panel, {}).setdefault(p.label, []).append(Path(p.run_dir))
     figure = out.with_name(f"{out.stem}_{task}_curves.png")
     if not groups:
@@ -512,26 +536,29 @@ def _sorted_sizes(scenarios: Sequence[str]) -> list[str]:
 
 def task_sections(task: str, spec: StudyTask, stages: list[str], points: Sequence[Point], rows: Rows,
                   references: References, out: Path) -> tuple[list[str], list[tuple[str, dict]]]:
-    """The sections of one task, and the ablation means the reading compares."""
-    first, last = stages[0], stages[-1]
+    """The sections of one task (``stages``: the curriculum's stage labels), and the ablation means the reading
+    compares."""
+    first, last, trained = default_size(spec, stages), stages[-1], trained_sizes(stages)
     methods = [METHOD_LABELS[m] for m in STUDY_METHODS]
     variants = [f"{METHOD_LABELS['cpf-rgr']}, {v}" for v in study_variants(points, task)]
-    cases = table_three_cases(task, [Scenario.parse(s) for s in stages])
-    across = _sorted_sizes(final_sizes(spec, [Scenario.parse(s) for s in stages]))
+    cases = table_three_cases(task, [Scenario.parse(s) for s in trained])
+    across = _sorted_sizes(final_sizes(spec, trained))
+    where = "trials of their own beside the curriculum" if spec.default_run_trials else "stage 1 of the curriculum"
     lines = [f"## Table I: {task}, the final curriculum policies ({' -> '.join(stages)})",
-             table_one(task, spec.table_one, stages, points, rows, references),
-             f"## Zero-shot: {task}, the {first} models (stage 1 = the default run) on bigger teams, unchanged",
+             table_one(task, spec.table_one, trained, points, rows, references),
+             f"## Zero-shot: {task}, the {first} models (the default run: {where}) on bigger teams, unchanged",
              "Each cell: the mean SR of the seeds [95 % t interval]; then every seed's SR in seed order. The ablations "
              "are CPF-RGR trained on the same scenario with the same budget.",
-             sizes_table(task, [*methods, *variants], "stage1", spec.table_one, [first], points, rows, references),
+             sizes_table(task, [*(default_label(spec, m) for m in STUDY_METHODS), *variants], "stage1",
+                         spec.table_one, [first], points, rows, references),
              f"## One policy for every size: {task}, the final models ({last}) on every size",
-             "trained: a stage of the curriculum; between / beyond: team sizes no stage trains on, inside or outside "
-             "the stages' range. Forgetting shows as a trained size below its zero-shot cell above.",
-             sizes_table(task, methods, "final", across, stages, points, rows, references),
+             "trained: a scenario of a stage of the curriculum; between / beyond: team sizes no stage trains on, "
+             "inside or outside the trained range. Forgetting shows as a trained size below its zero-shot cell above.",
+             sizes_table(task, methods, "final", across, trained, points, rows, references),
              f"## Table III: {task}, the final models with fewer and more opponents and agents",
              "Around every stage (and every training scenario of the paper's Table III), the same policy against 2 "
              "fewer to 2 more opponents and with one agent fewer and more.",
-             table_three(task, cases, stages, rows, references)]
+             table_three(task, cases, trained, rows, references)]
     tests = list(dict.fromkeys(t for v in cases.values() for t in v))
     figure_path = out.with_name(f"{out.stem}_{task}_generalization.png")
     figure = generalization_figure(task, tests, rows, references, figure_path)
@@ -539,7 +566,7 @@ def task_sections(task: str, spec: StudyTask, stages: list[str], points: Sequenc
         lines.append(f"![{task} generalisation]({figure.name}) Fig. 4 style: the final models' SR (mean of seeds, "
                      "95 % t interval) against the number of opponents, one line per method and team size, beside "
                      "the greedy team (Wilson interval).")
-    table, means = ablation_table(task, first, points, rows)
+    table, means = ablation_table(spec, first, points, rows)
     steps = next((f"{sum(stage_budgets(point_args(p))):,} env steps" for p in points
                   if p.variant and task_of(p) == task), "none trained")
     lines += [f"## Ablations: {task} {first}, the default run's budget ({steps})", table]
@@ -574,9 +601,10 @@ def write_study(points: Sequence[Point], references: References, out: Path, comm
         "episodes of a scenario. Per-seed SR intervals are Wilson intervals over the test episodes; **mean of "
         "seeds** give a 95 % t interval across the seeds; MR and EL are mean ± 95 % half-width. MR is the team "
         "reward (training may use another, see docs/cli.md).",
-        f"Every method trains the task's curriculum ({curricula_words(points)}): stage 1 is the default run, each "
-        "later stage starts from the one before (the paper's curriculum by model load). Table I and the across-size "
-        "table test the final model, the zero-shot table the stage-1 model.",
+        f"Every method trains the task's curriculum ({curricula_words(points)}), each later stage from the one "
+        "before (the paper's curriculum by model load); a stage written A+B trains both sizes in every update. "
+        "Table I and the across-size table test the final model, the zero-shot table the default run's (train.py "
+        "without options on the task: the curriculum's stage 1 where it starts there, else a trial of its own).",
     ]
     ablation_means = {}
     for task, spec in specs.items():
