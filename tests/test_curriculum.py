@@ -47,7 +47,10 @@ def test_cpu_presets_parse_and_validate(task):
     assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate] + [3e-4] * (len(mixes) - 1)
     stages = stages_of(args)
     budgets = stage_budgets(args)
-    assert len(budgets) == len(stages) and budgets[0] == train_defaults(task).total_timesteps
+    # Predator-prey's stage 1 is the default run; defender-attacker's 3v5 trains longer (3M env steps, the default
+    # run 2M).
+    first_budget = train_defaults(task).total_timesteps if task == "predator-prey" else 3_000_000
+    assert len(budgets) == len(stages) and budgets[0] == first_budget
     assert all(b % args.n_envs == 0 for b in budgets)
     # The task's own tuned settings but the locality, which follows stage 1's team.
     locality = (first[0].n_agents - 1, first[0].n_opponents) if task == "defender-attacker" else (4, 2)

@@ -263,8 +263,8 @@ def test_smoke_study_trains_a_three_stage_curriculum_evaluates_and_reports_pendi
     assert [r[0] for r in table_three if r[0]] == ["3v1 (trained)", "3v2 (trained)", "4v2 (trained)"]
     assert all(cell and cell != "pending" for r in table_three for cell in r[1:]), table_three
     ablations = _section(sections, "Ablations")
-    assert [r[0] for r in ablations] == ["full CPF-RGR (stage-1 model of the curriculum trials)",
-                                         "no opponent graph (= TRANSFER, stage-1 model)", "paper LSTM"]
+    assert [r[0] for r in ablations] == ["full CPF-RGR (the default run)",
+                                         "no opponent graph (= TRANSFER, the default run)", "paper LSTM"]
     assert all(r[1] not in ("", "pending") for r in ablations)
     assert len(_section(sections, "Wall time")) == 4
     assert (tmp_path / "RESULTS_predator-prey_curves.png").stat().st_size > 1000
