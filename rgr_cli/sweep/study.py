@@ -10,7 +10,8 @@ study is built, never copied here. The zero-shot table and the ablations refer t
 (defender-attacker, whose preset starts on 3v5: :attr:`StudyTask.default_run_trials`). After training, each trial
 tests
 
-- its stage-1 model on every Table I size of the task (the default-run models: the zero-shot table);
+- where stage 1 is the default run, its stage-1 model on every Table I size of the task: the zero-shot table (else
+  the default-run trials take that test);
 - its final model on every Table I size (Table I; the last stage is train.py's own evaluation) and on sizes between
   and beyond that no stage trains on: one policy for every size;
 - its final model on fewer and more opponents and agents around every stage and every training scenario of the
