@@ -80,9 +80,10 @@ class StudyTask:
     method and seed also trains the default run (variant :data:`DEFAULT_RUN`): the zero-shot table's models and the
     ablations' reference. False: the stage-1 models are the default runs."""
 
-    def default_scenario(self, stages: Sequence[Scenario]) -> Scenario:
-        """The scenario of the default-run models and the ablations: the task's default size, or stage 1's."""
-        return Scenario(*DEFAULT_SIZES[self.task]) if self.default_run_trials else stages[0]
+    def default_scenario(self, first: Scenario) -> Scenario:
+        """The scenario of the default-run models and the ablations: the task's default size, or ``first`` (stage 1's,
+        rank 0's)."""
+        return Scenario(*DEFAULT_SIZES[self.task]) if self.default_run_trials else first
 
     def ablation_variants(self) -> list[tuple[str, tuple[str, ...]]]:
         """The chosen :data:`ABLATIONS`, less those that equal the task's default (the summary it already uses)."""
@@ -153,9 +154,9 @@ def table_three_cases(task: str, stages: Sequence[Scenario]) -> dict[str, list[s
     return cases
 
 
-def trained_sizes(stage_labels: Sequence[str]) -> list[str]:
-    """Every scenario a curriculum trains on, in order, once each: ``["3v5", "3v5+2v3"]`` -> ``["3v5", "2v3"]``."""
-    return list(dict.fromkeys(size for label in stage_labels for size in label.split("+")))
+def trained_sizes(mixes: Sequence[tuple[Scenario, ...]]) -> list[Scenario]:
+    """Every scenario a curriculum trains on, in order, once each (3v5 -> 3v5+2v3: 3v5, 2v3)."""
+    return list(dict.fromkeys(scenario for mix in mixes for scenario in mix))
 
 
 def final_sizes(spec: StudyTask, trained: Sequence[Scenario | str]) -> list[str]:
@@ -168,7 +169,7 @@ def final_sizes(spec: StudyTask, trained: Sequence[Scenario | str]) -> list[str]
 def curriculum_evaluations(spec: StudyTask, mixes: Sequence[tuple[Scenario, ...]]) -> tuple[Evaluation, ...]:
     """What a curriculum trial tests after training (the last stage's own scenario is train.py's evaluation)."""
     last, covered = len(mixes), {str(mixes[-1][0])}
-    trained = [Scenario.parse(s) for s in trained_sizes([stage_label(mix) for mix in mixes])]
+    trained = trained_sizes(mixes)
     # The training scenarios and the Table I sizes get the run's full --eval-episodes.
     full = [s for s in dict.fromkeys([*spec.table_one, *map(str, trained)]) if s not in covered]
     unseen = [s for s in final_sizes(spec, trained) if s not in full and s not in covered]
@@ -202,7 +203,7 @@ def study_points(args: SweepArgs, train_argv: Sequence[str], root: Path) -> list
             for seed in args.seeds:
                 points.append(make_point(args, train_argv, root, spec.task, method, seed, label, size,
                                          evaluations=evaluations))
-        default = spec.default_scenario([mix[0] for mix in mixes])
+        default = spec.default_scenario(mixes[0][0])
         single = spec.ablation_argv(default, args.study_steps)
         singles = [(method, DEFAULT_RUN, ()) for method in STUDY_METHODS] if spec.default_run_trials else []
         singles += [("cpf-rgr", variant, variant_argv) for variant, variant_argv in spec.ablation_variants()]

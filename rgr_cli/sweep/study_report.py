@@ -17,7 +17,7 @@ from typing import Any
 
 from .. import runs
 from ..checkpoints import CheckpointManager
-from ..config import METHOD_LABELS, TASK_REWARDS, Scenario
+from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, parse_stages
 from ..tables import _markdown, _scenario_key
 from ..trainer import stage_budgets
 from .config import Point, point_args
@@ -235,7 +235,12 @@ def default_label(spec: StudyTask, method: str) -> str:
 
 def default_size(spec: StudyTask, stages: Sequence[str]) -> str:
     """The scenario of the default-run models and the ablations (``stages``: the curriculum's stage labels)."""
-    return str(spec.default_scenario([Scenario.parse(label.split("+")[0]) for label in stages]))
+    return str(spec.default_scenario(parse_stages(stages[0])[0][0]))
+
+
+def trained_labels(stages: Sequence[str]) -> list[str]:
+    """Every scenario the curriculum of these stage labels trains on, once each (``5v2+10v4``: both)."""
+    return [str(s) for s in trained_sizes(parse_stages(",".join(stages)))]
 
 
 def study_variants(points: Sequence[Point], task: str) -> list[str]:
@@ -367,7 +372,7 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
     bullets = []
     cpf, transfer, mlp = (METHOD_LABELS[m] for m in STUDY_METHODS)
     for task, spec in specs.items():
-        first, trained = default_size(spec, stages[task]), trained_sizes(stages[task])
+        first, trained = default_size(spec, stages[task]), trained_labels(stages[task])
         cpf_default, mlp_default = default_label(spec, "cpf-rgr"), default_label(spec, "mlp")
         bullets += target_bullets(task, f"zero-shot (the {first} model unchanged)", dict(spec.zero_shot_targets),
                                   "stage1", rows, cpf_default)
@@ -538,7 +543,7 @@ def task_sections(task: str, spec: StudyTask, stages: list[str], points: Sequenc
                   references: References, out: Path) -> tuple[list[str], list[tuple[str, dict]]]:
     """The sections of one task (``stages``: the curriculum's stage labels), and the ablation means the reading
     compares."""
-    first, last, trained = default_size(spec, stages), stages[-1], trained_sizes(stages)
+    first, last, trained = default_size(spec, stages), stages[-1], trained_labels(stages)
     methods = [METHOD_LABELS[m] for m in STUDY_METHODS]
     variants = [f"{METHOD_LABELS['cpf-rgr']}, {v}" for v in study_variants(points, task)]
     cases = table_three_cases(task, [Scenario.parse(s) for s in trained])
