@@ -108,9 +108,13 @@ def test_sigkill_mid_sweep_then_resume_ends_every_trial_on_its_budget(tmp_path):
     assert not (folder / "results.json").exists()
     unfinished = [d for d in trial_dirs(folder) if not (d / "model.zip").exists()]
     assert unfinished, "the sweep finished before it was killed; the test needs a longer budget"
+    # The killed sitting's wall time was saved as it went (every --report-every second).
+    killed_wall = float((folder / "wall_s.txt").read_text())
+    assert killed_wall > 0
 
     done = sweep("--root", str(tmp_path), "--name", "killed", "--resume")
     assert done.returncode == 0, done.stderr[-3000:]
+    assert float((folder / "wall_s.txt").read_text()) > killed_wall
     for d in trial_dirs(folder):
         assert read_trainer_state(d / "model.zip")["steps"] == BUDGET * 4
         steps = [int(line.split(",")[0]) for line in (d / "progress.csv").read_text().splitlines()[1:]]
@@ -118,6 +122,34 @@ def test_sigkill_mid_sweep_then_resume_ends_every_trial_on_its_budget(tmp_path):
     assert any("resumed 5v2" in (folder / f"{d.name}.log").read_text() for d in unfinished)
     rows = json.loads((folder / "results.json").read_text())
     assert [(r["method"], r["seed"]) for r in rows][:3] == [("mlp", 0), ("mlp", 1), ("mlp", "mean")]
+
+
+def test_wall_clock_adds_this_sitting_to_the_earlier_ones_and_saves_as_it_goes(tmp_path, monkeypatch):
+    from rgr_cli.sweep import runner
+
+    now = [100.0]
+    monkeypatch.setattr(runner.time, "monotonic", lambda: now[0])
+    (tmp_path / "wall_s.txt").write_text("50.0\n")
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    clock = runner.WallClock(tmp_path, archive)
+    assert clock.earlier == 50.0
+    now[0] = 130.0
+    assert clock.save() == 80.0
+    assert float((tmp_path / "wall_s.txt").read_text()) == float((archive / "wall_s.txt").read_text()) == 80.0
+    # A new sitting starts from what the killed one saved.
+    assert runner.WallClock(tmp_path).earlier == 80.0
+
+
+def test_wall_clock_ticks_while_its_block_runs(tmp_path):
+    from rgr_cli.sweep import runner
+
+    clock = runner.WallClock(tmp_path)
+    with clock.ticking(0.2):
+        deadline = time.monotonic() + 10
+        while not (tmp_path / "wall_s.txt").is_file() and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert float((tmp_path / "wall_s.txt").read_text()) >= 0.2
 
 
 def test_search_ends_with_a_train_command_line(tmp_path):

@@ -136,7 +136,7 @@ def write_aggregate(args, train_argv: Sequence[str], points: Sequence[Point], ro
 
     :param args: the sweep's ``SweepArgs``
     :param train_argv: the train.py options given to every trial
-    :param wall_s: wall time of this sweep process (a resumed sweep: of its last part)
+    :param wall_s: wall time of the sweep over all its sittings (``wall_s.txt``)
     """
     from ..machine import describe
     from ..plots import plot_seed_bands

@@ -3,12 +3,16 @@ search hyperparameters with Optuna and ASHA, and write the aggregate."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import shutil
 import socket
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -254,7 +258,7 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     if archive is not None:
         sync_archive(points, root, archive)
     if args.report_only:
-        write_tables(args, train_argv, points, root, add_wall_time(root, 0.0))
+        write_tables(args, train_argv, points, root, WallClock(root).earlier)
         if archive is not None:
             archive_sweep_files(root, archive)
         return 0
@@ -268,16 +272,17 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
         archive_sweep_files(root, archive)
     import ray
 
-    start = time.monotonic()
+    clock = WallClock(root, archive)
     try:
         _check_resources(args)
         kind = f"search of {args.num_samples} configurations" if args.search else f"{len(points)} trials"
         print(f"sweep {sweep_name(args)}: {kind} on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs, "
               f"{args.cpus_per_trial:g} per trial) -> {root}", flush=True)
-        results = _tuner(args, points, root).fit()
+        with clock.ticking(args.report_every):
+            results = _tuner(args, points, root).fit()
     finally:
         ray.shutdown()
-    wall = add_wall_time(root, time.monotonic() - start)
+        wall = clock.save()
     failed = [r for r in results if r.error is not None]
     for r in failed:
         key = r.config["point"]["key"] if r.config else "?"
@@ -295,12 +300,42 @@ def run_sweep(args: SweepArgs, train_argv: list[str]) -> int:
     return 1 if failed else 0
 
 
-def add_wall_time(root: Path, seconds: float) -> float:
-    """Add this process's wall time to the sweep's total (``wall_s.txt``: a resumed sweep counts every part)."""
-    path = root / WALL_FILE
-    total = seconds + (float(path.read_text()) if path.is_file() else 0.0)
-    path.write_text(f"{total:.1f}\n")
-    return total
+class WallClock:
+    """The sweep's wall time over all its sittings (``wall_s.txt``): what the earlier sittings counted plus this
+    one's so far. Saved every ``--report-every`` seconds while the trials run and at the end, so a sitting killed
+    outright (a session that ends, a crash) still counts all but its last interval; copied into ``--archive`` as it
+    goes, for a fresh clone."""
+
+    def __init__(self, root: Path, archive: Path | None = None):
+        self.path, self.archive = root / WALL_FILE, archive
+        self.earlier = float(self.path.read_text()) if self.path.is_file() else 0.0
+        self.start = time.monotonic()
+
+    def save(self) -> float:
+        """Write the total so far; return it in seconds."""
+        total = self.earlier + time.monotonic() - self.start
+        self.path.write_text(f"{total:.1f}\n")
+        if self.archive is not None and self.archive.is_dir():
+            shutil.copy2(self.path, self.archive / WALL_FILE)
+        return total
+
+    @contextlib.contextmanager
+    def ticking(self, every_s: float) -> Iterator[None]:
+        """Save every ``every_s`` seconds from a thread until the block ends (a thread, not a Tune callback: a
+        restored Tune experiment brings back the callbacks it pickled, with another process's clock)."""
+        stop = threading.Event()
+
+        def tick() -> None:
+            while not stop.wait(every_s):
+                self.save()
+
+        thread = threading.Thread(target=tick, name="sweep-wall-clock", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
 
 
 def study_command(args: SweepArgs, train_argv: list[str], root: Path) -> str:
