@@ -307,12 +307,12 @@ PAPER_PPO = dict(
 # run; defender-attacker with 3v5 and the locality of that team (2 teammates, 5 attackers), since policies
 # fine-tuned from 2v3 stayed at 89-93 % on 3v5 whatever the stage budget, critic or view, and the 3v5-first pair
 # reached 94-96 % there and 98-99 % at 5v8 on 3 of 3 seeds; its first stage at 3M env steps instead of 2M gave
-# 96.7-98.0 % at 3v5 on 3 seeds (docs/cli.md, "The 3v5-first defender-attacker preset"). Sizes in between and
-# beyond are tested, not trained.
+# 96.7-98.0 % at 3v5 on 3 seeds (docs/cli.md, "The 3v5-first defender-attacker preset"), with the training SR still
+# rising at 3M on every seed, so it trains 4M. Sizes in between and beyond are tested, not trained.
 CPU_CURRICULA: dict[str, dict[str, str | int]] = {
     "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="1600000,307200,307200",
                           stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
-    "defender-attacker": dict(curriculum="3v5,3v5+2v3", stage_steps="3000000,307200",
+    "defender-attacker": dict(curriculum="3v5,3v5+2v3", stage_steps="4000000,307200",
                               stage_learning_rates="1e-3,3e-4", workers=2, nearest_allies=2, nearest_opponents=5),
 }
 

@@ -47,9 +47,9 @@ def test_cpu_presets_parse_and_validate(task):
     assert parse_stage_learning_rates(args.stage_learning_rates) == [args.learning_rate] + [3e-4] * (len(mixes) - 1)
     stages = stages_of(args)
     budgets = stage_budgets(args)
-    # Predator-prey's stage 1 is the default run; defender-attacker's 3v5 trains longer (3M env steps, the default
+    # Predator-prey's stage 1 is the default run; defender-attacker's 3v5 trains longer (4M env steps, the default
     # run 2M).
-    first_budget = train_defaults(task).total_timesteps if task == "predator-prey" else 3_000_000
+    first_budget = train_defaults(task).total_timesteps if task == "predator-prey" else 4_000_000
     assert len(budgets) == len(stages) and budgets[0] == first_budget
     assert all(b % args.n_envs == 0 for b in budgets)
     # The task's own tuned settings but the locality, which follows stage 1's team.
