@@ -2,6 +2,10 @@
 
     python models/export.py runs/s19/loc_da_s0
     python models/export.py runs/s19/loc_pp_s0 --set nearest_opponents=2
+    python models/export.py runs/paper_presets/TRIAL/stages/stage1_5v2.zip     # a curriculum's first stage
+
+A model archive instead of a run folder exports that archive: a curriculum keeps every stage's model under
+``stages/``, so its first stage (the default run where the curriculum starts with it) ships beside its final one.
 
 ``--set`` changes a locality setting saved with the policy (``nearest_allies``, ``nearest_opponents``,
 ``comm_range``): these hold no weights, so the file plays as if it had been trained with the new value wherever the
@@ -36,7 +40,7 @@ def _setting(text: str) -> tuple[str, object]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path, help="a run folder with a final model.zip")
+    parser.add_argument("run", type=Path, help="a run folder with a final model.zip, or a model archive of a run")
     parser.add_argument("--set", type=_setting, action="append", default=[], metavar="NAME=VALUE",
                         help=f"change a saved locality setting ({', '.join(SETTABLE)})")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "models")
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from sb3_rgr.transfer import saved_policy_kwargs
 
     th.set_num_threads(1)
-    source = opts.run / "model.zip"
+    source = opts.run if opts.run.is_file() else opts.run / "model.zip"
     with zipfile.ZipFile(source) as archive:
         state = json.loads(archive.read(TRAINER_MEMBER))
     state.pop("format", None)

@@ -13,6 +13,7 @@ import torch as th
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from rgr_cli import runs  # noqa: E402
 from rgr_cli.config import (  # noqa: E402
     CPU_CURRICULA,
     DEFAULT_SIZES,
@@ -106,6 +107,15 @@ def test_tiny_curriculum_then_every_stage_is_evaluated(tmp_path):
     rows = json.loads((out / "results.json").read_text())
     assert sorted({r["scenario"] for r in rows}) == ["2v1", "3v2", "4v2", "6v3"]
     assert all(r["episodes"] == 4 for r in rows)
+    # models/export.py ships the final policy and a stage's model, each named by the scenario it finished on.
+    shipped = tmp_path / "models"
+    for source in (run, run / "stages" / "stage1_2v1.zip"):
+        result = subprocess.run([sys.executable, "models/export.py", str(source), "--out-dir", str(shipped)],
+                                cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+    for scenario in ("2v1", "4v2"):
+        ref = runs.resolve_policy(str(shipped / f"predator-prey_cpf-rgr_{scenario}.zip"))
+        assert (ref.task, ref.method, str(ref.trained_on)) == ("predator-prey", "cpf-rgr", scenario)
 
 
 def test_start_stage_from_a_finished_first_stage_is_the_full_run(tmp_path):

@@ -37,9 +37,9 @@ def test_models_are_shipped_small_and_named_by_scenario():
 def test_every_model_loads_and_wins_on_its_scenario(path):
     """50 test episodes of its own scenario: far above a random team (0 %; a file that loads wrong plays like one),
     and CPF-RGR and MLP files above the greedy team. TRANSFER files are the baseline as trained, not a winner: its
-    predator-prey preset final plays 15v5 level with greedy (69.2 against 71.2 % over 500 episodes, models/README.md),
-    so they are held to the floor only. The weakest file held to greedy, the MLP on predator-prey 5v2 (92.0 %), leads it
-    by 23 points."""
+    predator-prey preset final plays 15v5 below greedy (61.7 against 72.7 % over 1000 episodes, models/README.md;
+    60 % on these 50), so they are held to the floor only. The weakest file held to greedy, the MLP on predator-prey
+    5v2 (92.0 %), leads it by 23 points."""
     ref = runs.resolve_policy(str(path))
     trained, greedy = evaluate(ref.task, [ref.trained_on], [ref], ["greedy"], EPISODES, 25, seed=10_000,
                                max_cycles=ref.max_cycles)

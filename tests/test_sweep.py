@@ -506,6 +506,30 @@ def test_study_report_takes_the_defender_attacker_zero_shot_and_ablations_from_t
     assert "CPF-RGR's 2v3 model is at or above the MLP's on 9 of 9 (seed, size) pairs" in text
 
 
+def test_study_report_takes_a_trials_budgets_from_what_it_ran(tmp_path):
+    """A trial names its preset; one edited after the trial ran must not rewrite that trial's budgets, and trials of
+    one task that ran other budgets are named apart."""
+    import dataclasses
+
+    from rgr_cli import runs
+    from rgr_cli.sweep.config import parse_sweep, point_args
+    from rgr_cli.sweep.study import study_points
+    from rgr_cli.sweep.study_report import budget_words, setting_differences
+
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
+    points = [p for p in study_points(args, train_argv, tmp_path / "paper")
+              if p.key.startswith("defender") and not p.variant]
+    now = point_args(points[0])
+    first, *_, last = now.stage_steps.split(",")
+    assert f"3v5 ({int(first):,}) -> 3v5+2v3 ({int(last):,})" in budget_words(points[0])
+    ran = dataclasses.replace(point_args(points[0]), stage_steps=f"1000000,{last}")
+    Path(points[0].run_dir).mkdir(parents=True)
+    runs.save_config(Path(points[0].run_dir), ran, "ran")
+    assert f"3v5 (1,000,000) -> 3v5+2v3 ({int(last):,})" in budget_words(points[0])
+    text = setting_differences(points)
+    assert "(1,000,000)" in text and f"({int(first):,})" in text and "its trials differ" in text
+
+
 def test_study_report_names_the_learning_rate_schedule():
     from rgr_cli.sweep.study_report import _lr_words
 

@@ -316,8 +316,9 @@ def load_sweep(root: Path) -> tuple[SweepArgs, list[str]]:
 
 
 def save_points(root: Path, points: Sequence[Point]) -> None:
-    """The trials of a study as it was built (``points.json``): a resumed study keeps them, so a preset changed
-    between two sittings cannot change the trials half-way."""
+    """The trials of a study as it was built (``points.json``): a resumed study keeps its list of trials and their
+    evaluations. A trial names its preset, so its budgets are the preset's when it starts (recorded in its
+    ``config.json``, which the report reads)."""
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".{POINTS_FILE}.tmp-{os.getpid()}"
     tmp.write_text(json.dumps([p.as_dict() for p in points], indent=2))

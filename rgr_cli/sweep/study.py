@@ -4,11 +4,11 @@ training.
 
 Per task, every method (CPF-RGR, TRANSFER, MLP) and seed trains the task's CPU curriculum preset
 (``train.py --preset cpu-predator-prey`` / ``cpu-defender-attacker``: a first stage, then short stages on bigger
-teams, every stage from the one before). Its stages and budgets are read from :data:`rgr_cli.config.PRESETS` when the
-study is built, never copied here. The zero-shot table and the ablations refer to train.py's default run on the task
-(5v2 / 2v3): the curriculum's stage 1 where the preset starts with it (predator-prey), else trials of their own
-(defender-attacker, whose preset starts on 3v5: :attr:`StudyTask.default_run_trials`). After training, each trial
-tests
+teams, every stage from the one before). Its stages and budgets are those of :data:`rgr_cli.config.PRESETS`, never
+copied here: a trial names its preset and records what it ran in its ``config.json``. The zero-shot table and the
+ablations refer to train.py's default run on the task (5v2 / 2v3): the curriculum's stage 1 where the preset starts
+with it (predator-prey), else trials of their own (defender-attacker, whose preset starts on 3v5:
+:attr:`StudyTask.default_run_trials`). After training, each trial tests
 
 - where stage 1 is the default run, its stage-1 model on every Table I size of the task: the zero-shot table (else
   the default-run trials take that test);

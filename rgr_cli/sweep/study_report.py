@@ -17,7 +17,7 @@ from typing import Any
 
 from .. import runs
 from ..checkpoints import CheckpointManager
-from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, parse_stages
+from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, TrainArgs, parse_stages
 from ..tables import _markdown, _scenario_key
 from ..trainer import stage_budgets
 from .config import Point, point_args
@@ -278,7 +278,7 @@ def ablation_table(spec: StudyTask, scenario: str, points: Sequence[Point],
 def trial_timing(point: Point) -> dict[str, Any]:
     """``{"status", "train_s", "eval_s", "steps", "budget", "machine"}`` of a trial from its run folder."""
     run_dir = Path(point.run_dir)
-    budget = sum(stage_budgets(point_args(point)))
+    budget = sum(stage_budgets(trial_args(point)))
     timing_path = run_dir / runs.EVAL / TIMING_FILE
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
     eval_s = sum(timing.get("evaluations", {}).values())
@@ -451,10 +451,17 @@ def _lr_words(config: dict) -> str:
                     else ", linearly down to 0")
 
 
+def trial_args(point: Point) -> TrainArgs:
+    """The train.py arguments of a trial as it ran (its ``config.json``), else as its command line reads today: a
+    trial names its preset, so a preset edited after a trial ran must not rewrite that trial's budgets."""
+    run_dir = Path(point.run_dir)
+    return runs.load_config(run_dir)[0] if (run_dir / runs.CONFIG).is_file() else point_args(point)
+
+
 def budget_words(point: Point) -> str:
-    """The stages and budgets of a curriculum trial, from its command line (the preset as it was at run time)."""
-    args = point_args(point)
-    stages = " -> ".join(f"{s} ({b:,})" for s, b in zip(point.scenario.split("-"), stage_budgets(args), strict=True))
+    """The stages and budgets of a curriculum trial as it ran (:func:`trial_args`)."""
+    budgets = stage_budgets(trial_args(point))
+    stages = " -> ".join(f"{s} ({b:,})" for s, b in zip(point.scenario.split("-"), budgets, strict=True))
     return f"{task_of(point)} trains {stages} env steps"
 
 
@@ -465,9 +472,15 @@ def setting_differences(points: Sequence[Point]) -> str:
         config = trial_config(p) if p.method == "cpf-rgr" and not p.variant else None
         if config is not None:
             configs.setdefault(task_of(p), config)
-    curricula = {task_of(p): p for p in points if p.method == "cpf-rgr" and not p.variant}
-    parts = [f"{budget_words(p)} (the paper: {PAPER_STAGE_STEPS / 1e6:.0f}M per stage over five stages)"
-             for p in curricula.values()]
+    curricula: dict[str, list[str]] = {}
+    for p in points:
+        if not p.variant:
+            curricula.setdefault(task_of(p), [])
+            if (words := budget_words(p)) not in curricula[task_of(p)]:
+                curricula[task_of(p)].append(words)
+    # Trials of one task that ran other budgets (a preset edited mid-study) are named, never averaged silently.
+    parts = [f"{' / '.join(words)}{' (its trials differ)' if len(words) > 1 else ''} (the paper: "
+             f"{PAPER_STAGE_STEPS / 1e6:.0f}M per stage over five stages)" for words in curricula.values()]
     for task, c in configs.items():
         reward = c.get("reward") or TASK_REWARDS[task]
         credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
@@ -572,7 +585,7 @@ def task_sections(task: str, spec: StudyTask, stages: list[str], points: Sequenc
                      "95 % t interval) against the number of opponents, one line per method and team size, beside "
                      "the greedy team (Wilson interval).")
     table, means = ablation_table(spec, first, points, rows)
-    steps = next((f"{sum(stage_budgets(point_args(p))):,} env steps" for p in points
+    steps = next((f"{sum(stage_budgets(trial_args(p))):,} env steps" for p in points
                   if p.variant and task_of(p) == task), "none trained")
     lines += [f"## Ablations: {task} {first}, the default run's budget ({steps})", table]
     return lines, means
