@@ -530,6 +530,19 @@ def test_study_report_takes_a_trials_budgets_from_what_it_ran(tmp_path):
     assert "(1,000,000)" in text and f"({int(first):,})" in text and "its trials differ" in text
 
 
+def test_the_live_view_shows_the_budget_a_trial_reports(capsys):
+    """A restored sweep brings back the live view it was built with; a trial's own report of its budget wins."""
+    from types import SimpleNamespace
+
+    from rgr_cli.sweep.runner import _live_view_class
+
+    view = _live_view_class()({"k": "CPF-RGR 3v5 seed 0"}, {"k": 3_307_200}, every_s=1e9)
+    trial = SimpleNamespace(trial_id="t0", config={"point": {"key": "k"}}, status="RUNNING")
+    view.on_trial_result(0, [trial], trial, {"env_steps": 4096, "budget": 4_307_200, "success": 0.5})
+    view.on_trial_complete(0, [trial], trial)
+    assert "4,096/4,307,200 env steps" in capsys.readouterr().out
+
+
 def test_study_report_names_the_learning_rate_schedule():
     from rgr_cli.sweep.study_report import _lr_words
 

@@ -117,7 +117,7 @@ def _live_view_class():
             for trial in trials:
                 result = self.latest.get(trial.trial_id, {})
                 steps = _fmt_steps(result.get("env_steps"))
-                budget = self.budgets.get(trial.config["point"]["key"])
+                budget = result.get("budget", self.budgets.get(trial.config["point"]["key"]))
                 budget = f"/{budget:,}" if budget else ""
                 sr = result.get("test_sr")
                 sr_text = f"test SR {sr:5.1f} %" if sr is not None else (

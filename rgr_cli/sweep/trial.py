@@ -82,9 +82,11 @@ def _report(metrics: dict[str, Any]) -> None:
     tune.report({k: v for k, v in metrics.items() if v is not None})
 
 
-def _progress_metrics(update: dict[str, Any]) -> dict[str, Any]:
+def _progress_metrics(update: dict[str, Any], budget: int) -> dict[str, Any]:
     return {
-        "env_steps": update["env_steps"], "updates": update["updates"], "stage": update["stage"],
+        # The budget as this trial reads its preset now (the live view's, built when the sweep first started, may be
+        # older on a restored sweep).
+        "env_steps": update["env_steps"], "budget": budget, "updates": update["updates"], "stage": update["stage"],
         # Tune's schedulers compare numbers: no finished episode yet counts as no success.
         "success": update["success"] if update["success"] is not None else 0.0, "return": update["return"],
         "done": False,
@@ -107,6 +109,7 @@ def run_trial(config: dict[str, Any], archive: str | None = None) -> None:
     """
     from ..errors import CLIError
     from ..parsing import parse_train
+    from ..trainer import stage_budgets
     from ..training import run_training
     from .archive import archive_trial
 
@@ -120,7 +123,9 @@ def run_trial(config: dict[str, Any], archive: str | None = None) -> None:
             if (run_dir / runs.CONFIG).is_file():
                 argv.append("--resume")
             try:
-                status = run_training(parse_train(argv), on_update=lambda u: _report(_progress_metrics(u)))
+                invocation = parse_train(argv)
+                budget = sum(stage_budgets(invocation.args))
+                status = run_training(invocation, on_update=lambda u: _report(_progress_metrics(u, budget)))
             except CLIError as exc:
                 print(f"error: {exc}", flush=True)
                 raise RuntimeError(f"train.py failed for {run_dir}: {exc}") from None
