@@ -17,7 +17,7 @@ from typing import Any
 
 from .. import runs
 from ..checkpoints import CheckpointManager
-from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, TrainArgs, parse_stages
+from ..config import METHOD_LABELS, TASK_REWARDS, Scenario, TrainArgs, parse_stages, worker_count
 from ..tables import _markdown, _scenario_key
 from ..trainer import stage_budgets
 from .config import Point, point_args
@@ -318,8 +318,10 @@ def wall_summary(points: Sequence[Point], timings: dict[str, dict[str, Any]], wa
     curricula = [(timings[p.key]["train_s"] or 0) + timings[p.key]["eval_s"] for p in done if n_stages(p) > 1]
     longest = f"; the longest curriculum trial took {max(curricula) / 60:.0f} min" if curricula else ""
     threads = sorted({point_args(p).torch_threads for p in points})
+    widths = sorted({worker_count(point_args(p)) for p in points})
     return (f"{len(done)} of {len(points)} trials finished, {core_s / 3600:.1f} h of training and evaluation in all "
-            f"(each trial on {' or '.join(map(str, threads))} torch thread(s), i.e. one core){longest}. The sweep "
+            f"(each trial {' or '.join(map(str, widths))} training process(es) of {' or '.join(map(str, threads))} "
+            f"torch thread(s): the mixed stages take one process per scenario){longest}. The sweep "
             f"processes ran {wall_s / 3600:.1f} h of wall time over all sittings, two trials at a time on "
             f"{'; '.join(machines)}. Training minutes are the trainer's own clock (resumed parts added up); "
             "evaluation minutes cover the study's extra tests, not train.py's own one.")
@@ -422,7 +424,8 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
     if curricula:
         within = sum((t["train_s"] or 0) + t["eval_s"] <= CURRICULUM_MINUTES * 60 for _, t in curricula)
         bullets.append(f"Wall time: {within} of {len(curricula)} finished curriculum trials took <= "
-                       f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, one core each).")
+                       f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, each beside another "
+                       "trial on the machine's cores).")
     return bullets or ["No trial has finished yet."]
 
 
