@@ -18,8 +18,8 @@ train: $(VENV)/.installed
 test: $(VENV)/.installed
 	WANDB_MODE=disabled $(PY) -m pytest -q -n 2
 
-# The reproduction study (docs/RESULTS.md, docs/sweeps.md): 42 trials through the cpu-* curriculum presets, about 29
-# core-hours (15 h on 2 cores). It takes several sittings: stop it any time, run it again and it resumes.
+# The reproduction study (docs/RESULTS.md, docs/sweeps.md): 51 trials through the cpu-* curriculum presets, about 23
+# trial-hours (12 h of wall on 2 cores). It takes several sittings: stop it any time, run it again and it resumes.
 reproduce: $(VENV)/.installed
 	$(PY) sweep.py --study paper --name paper_presets --results docs/RESULTS.md --archive results/paper_presets $$(test -f runs/paper_presets/sweep.json && echo --resume)
 
