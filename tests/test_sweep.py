@@ -532,11 +532,16 @@ def test_study_report_takes_a_trials_budgets_from_what_it_ran(tmp_path):
 
 def test_the_live_view_shows_the_budget_a_trial_reports(capsys):
     """A restored sweep brings back the live view it was built with; a trial's own report of its budget wins."""
+    import pickle
     from types import SimpleNamespace
 
-    from rgr_cli.sweep.runner import _live_view_class
+    from ray import cloudpickle
 
-    view = _live_view_class()({"k": "CPF-RGR 3v5 seed 0"}, {"k": 3_307_200}, every_s=1e9)
+    from rgr_cli.sweep.live_view import LiveView
+
+    # Tune pickles the callbacks with the experiment: by name, so a restored sweep runs the view's current code.
+    assert b"on_trial_result" not in cloudpickle.dumps(LiveView({}, {}, every_s=1.0))
+    view = pickle.loads(pickle.dumps(LiveView({"k": "CPF-RGR 3v5 seed 0"}, {"k": 3_307_200}, every_s=1e9)))
     trial = SimpleNamespace(trial_id="t0", config={"point": {"key": "k"}}, status="RUNNING")
     view.on_trial_result(0, [trial], trial, {"env_steps": 4096, "budget": 4_307_200, "success": 0.5})
     view.on_trial_complete(0, [trial], trial)

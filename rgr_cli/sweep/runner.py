@@ -89,59 +89,6 @@ def _check_resources(args: SweepArgs) -> None:
             raise CLIError(f"each trial asks for {need:g} {name}, the Ray cluster has {total.get(name, 0):g}")
 
 
-def _fmt_steps(n: Any) -> str:
-    return "-" if n is None else f"{int(n):,}"
-
-
-def _live_view_class():
-    from ray import tune
-
-    class LiveView(tune.Callback):
-        """One line per trial (method, seed, scenario, env steps, rolling SR), printed every ``every_s`` seconds
-        and when a trial ends."""
-
-        def __init__(self, labels: dict[str, str], budgets: dict[str, int], every_s: float):
-            self.labels, self.budgets, self.every_s = labels, budgets, every_s
-            self.latest: dict[str, dict[str, Any]] = {}
-            self.status: dict[str, str] = {}
-            self.last_print = 0.0
-
-        def _label(self, trial) -> str:
-            key = trial.config["point"]["key"]
-            name = self.labels.get(key, key)
-            return f"{name} {trial.trial_id}" if "hyperparameters" in trial.config else name
-
-        def _print(self, trials) -> None:
-            self.last_print = time.monotonic()
-            lines = [time.strftime("%H:%M:%S") + f" sweep: {len(trials)} trials"]
-            for trial in trials:
-                result = self.latest.get(trial.trial_id, {})
-                steps = _fmt_steps(result.get("env_steps"))
-                budget = result.get("budget", self.budgets.get(trial.config["point"]["key"]))
-                budget = f"/{budget:,}" if budget else ""
-                sr = result.get("test_sr")
-                sr_text = f"test SR {sr:5.1f} %" if sr is not None else (
-                    f"SR {100 * result['success']:5.1f} %" if "success" in result else "SR     -  ")
-                lines.append(f"  {self._label(trial):<42} {steps:>11}{budget} env steps  {sr_text}  "
-                             f"{self.status.get(trial.trial_id, trial.status.lower())}")
-            print("\n".join(lines), flush=True)
-
-        def on_trial_result(self, iteration, trials, trial, result, **info):
-            self.latest[trial.trial_id] = result
-            if time.monotonic() - self.last_print >= self.every_s:
-                self._print(trials)
-
-        def on_trial_complete(self, iteration, trials, trial, **info):
-            self.status[trial.trial_id] = "done"
-            self._print(trials)
-
-        def on_trial_error(self, iteration, trials, trial, **info):
-            self.status[trial.trial_id] = "failed"
-            self._print(trials)
-
-    return LiveView
-
-
 def _budget(point: Point) -> int:
     from ..trainer import stage_budgets
     from .config import point_args
@@ -165,6 +112,8 @@ def _archive(args: SweepArgs) -> Path | None:
 def _tuner(args: SweepArgs, points: list[Point], root: Path):
     from ray import tune
 
+    from .live_view import LiveView
+
     resources = {"cpu": args.cpus_per_trial, "gpu": args.gpus_per_trial}
     # The archive is a parameter of the trainable, not of the trials' configs: a restored Tune experiment takes the
     # trainable of this process, so it archives where this command line says.
@@ -179,7 +128,7 @@ def _tuner(args: SweepArgs, points: list[Point], root: Path):
     budgets = {p.key: _budget(p) for p in points}
     run_config = tune.RunConfig(
         name=TUNE_DIR, storage_path=str(root), verbose=0,
-        callbacks=[_live_view_class()(labels, budgets, args.report_every)],
+        callbacks=[LiveView(labels, budgets, args.report_every)],
         failure_config=tune.FailureConfig(max_failures=0),
     )
     if not args.search:
