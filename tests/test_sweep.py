@@ -530,6 +530,25 @@ def test_study_report_takes_a_trials_budgets_from_what_it_ran(tmp_path):
     assert "(1,000,000)" in text and f"({int(first):,})" in text and "its trials differ" in text
 
 
+def test_study_report_names_the_curriculum_trials_over_the_wall_bound(tmp_path):
+    from rgr_cli.sweep.config import parse_sweep
+    from rgr_cli.sweep.study import study_points
+    from rgr_cli.sweep.study_report import CURRICULUM_MINUTES, curriculum_wall, n_stages
+
+    args, train_argv = parse_sweep(["--study", "paper", "--root", str(tmp_path), "--name", "paper"])
+    points = study_points(args, train_argv, tmp_path / "paper")
+    curricula = [p for p in points if n_stages(p) > 1][:3]
+    pending = {"status": "pending", "train_s": None, "eval_s": 0.0}
+    timings = {p.key: dict(pending) for p in points}
+    assert curriculum_wall(points, timings) is None
+    for p, minutes in zip(curricula, (CURRICULUM_MINUTES - 1, CURRICULUM_MINUTES + 13, 30.0)):
+        timings[p.key] = {"status": "done", "train_s": minutes * 60 - 30, "eval_s": 30.0}
+    text = curriculum_wall(points, timings)
+    slow = curricula[1]
+    assert text.startswith("Wall time: 2 of 3 finished curriculum trials took <= 90 min")
+    assert text.endswith(f"over it: {slow.key.split('__')[0]} {slow.label} {slow.scenario} seed {slow.seed} 103 min.")
+
+
 def test_the_live_view_shows_the_budget_a_trial_reports(capsys):
     """A restored sweep brings back the live view it was built with; a trial's own report of its budget wins."""
     import pickle

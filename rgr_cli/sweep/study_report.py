@@ -327,6 +327,20 @@ def wall_summary(points: Sequence[Point], timings: dict[str, dict[str, Any]], wa
             "evaluation minutes cover the study's extra tests, not train.py's own one.")
 
 
+def curriculum_wall(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> str | None:
+    """How many finished curriculum trials kept within :data:`CURRICULUM_MINUTES`, naming those that did not
+    (None while none has finished)."""
+    minutes = [(p, ((t["train_s"] or 0) + t["eval_s"]) / 60) for p in points
+               if n_stages(p) > 1 and (t := timings[p.key])["status"] == "done"]
+    if not minutes:
+        return None
+    over = [f"{task_of(p)} {p.label} {p.scenario} seed {p.seed} {m:.0f} min" for p, m in minutes
+            if m > CURRICULUM_MINUTES]
+    return (f"Wall time: {len(minutes) - len(over)} of {len(minutes)} finished curriculum trials took <= "
+            f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, each beside another trial on the "
+            "machine's cores)" + (f"; over it: {', '.join(over)}." if over else "."))
+
+
 def _overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
     if math.isnan(a["sr_low"]) or math.isnan(b["sr_low"]):
         return True
@@ -420,12 +434,9 @@ def reading(specs: dict[str, StudyTask], stages: dict[str, list[str]], rows: Row
             sure = "within the seed spread" if _overlap(m, full) else "outside the seed spread"
             bullets.append(f"{task} ablation '{name}': {m['sr']:.1f} % vs {full['sr']:.1f} % for the full model "
                            f"({m['sr'] - full['sr']:+.1f} points, {sure}).")
-    curricula = [(p, timings[p.key]) for p in points if n_stages(p) > 1 and timings[p.key]["status"] == "done"]
-    if curricula:
-        within = sum((t["train_s"] or 0) + t["eval_s"] <= CURRICULUM_MINUTES * 60 for _, t in curricula)
-        bullets.append(f"Wall time: {within} of {len(curricula)} finished curriculum trials took <= "
-                       f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, each beside another "
-                       "trial on the machine's cores).")
+    wall = curriculum_wall(points, timings)
+    if wall:
+        bullets.append(wall)
     return bullets or ["No trial has finished yet."]
 
 
