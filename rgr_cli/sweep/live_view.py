@@ -11,9 +11,7 @@ from typing import Any
 
 from ray import tune
 
-
-def _fmt_steps(n: Any) -> str:
-    return "-" if n is None else f"{int(n):,}"
+from .runner import _fmt_steps
 
 
 class LiveView(tune.Callback):

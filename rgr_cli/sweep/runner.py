@@ -89,6 +89,12 @@ def _check_resources(args: SweepArgs) -> None:
             raise CLIError(f"each trial asks for {need:g} {name}, the Ray cluster has {total.get(name, 0):g}")
 
 
+def _fmt_steps(n: Any) -> str:
+    # Here, not in live_view, for the sweeps started before the view became a module-level class: their pickled
+    # view looks this function up in this module when Tune restores them.
+    return "-" if n is None else f"{int(n):,}"
+
+
 def _budget(point: Point) -> int:
     from ..trainer import stage_budgets
     from .config import point_args
