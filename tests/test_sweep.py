@@ -556,12 +556,12 @@ def test_the_live_view_shows_the_budget_a_trial_reports(capsys):
 
     from ray import cloudpickle
 
+    from rgr_cli.sweep import runner
     from rgr_cli.sweep.live_view import LiveView
 
     # Tune pickles the callbacks with the experiment: by name, so a restored sweep runs the view's current code.
     assert b"on_trial_result" not in cloudpickle.dumps(LiveView({}, {}, every_s=1.0))
     # The views pickled by value before that (a class inside a function) find their helper where it was.
-    from rgr_cli.sweep import runner
     assert runner._fmt_steps(4096) == "4,096"
     view = pickle.loads(pickle.dumps(LiveView({"k": "CPF-RGR 3v5 seed 0"}, {"k": 3_307_200}, every_s=1e9)))
     trial = SimpleNamespace(trial_id="t0", config={"point": {"key": "k"}}, status="RUNNING")
