@@ -298,14 +298,28 @@ def _minutes(seconds: float | None) -> str:
     return "-" if seconds is None else f"{seconds / 60:.1f}"
 
 
+def _trial_name(p: Point) -> str:
+    return f"{task_of(p)} {p.label} {p.scenario} seed {p.seed}"
+
+
+def _trial_s(timing: dict[str, Any]) -> float:
+    """A trial's training and evaluation seconds (training 0 where none is recorded yet)."""
+    return (timing["train_s"] or 0) + timing["eval_s"]
+
+
+def _finished_curricula(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> list[tuple[Point, float]]:
+    """Every finished trial of more than one stage, with its seconds (:func:`_trial_s`)."""
+    return [(p, _trial_s(timings[p.key])) for p in points if n_stages(p) > 1 and timings[p.key]["status"] == "done"]
+
+
 def wall_table(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> str:
     header = ["Trial", "Status", "Env steps", "Training min", "Evaluation min", "Total min"]
     body = []
     for p in points:
         t = timings[p.key]
-        total = None if t["train_s"] is None else t["train_s"] + t["eval_s"]
+        total = None if t["train_s"] is None else _trial_s(t)
         steps = f"{t['steps']:,} of {t['budget']:,}" if t["status"] != "done" else f"{t['budget']:,}"
-        body.append([f"{task_of(p)} {p.label} {p.scenario} seed {p.seed}", t["status"], steps,
+        body.append([_trial_name(p), t["status"], steps,
                      _minutes(t["train_s"]), _minutes(t["eval_s"] or None), _minutes(total)])
     return _markdown(header, body)
 
@@ -313,9 +327,9 @@ def wall_table(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> s
 def wall_summary(points: Sequence[Point], timings: dict[str, dict[str, Any]], wall_s: float, machine: str) -> str:
     """Totals of the wall-time table: core time of the finished trials, the sweep's own wall time, the machines."""
     done = [p for p in points if timings[p.key]["status"] == "done"]
-    core_s = sum((timings[p.key]["train_s"] or 0) + timings[p.key]["eval_s"] for p in done)
+    core_s = sum(_trial_s(timings[p.key]) for p in done)
     machines = sorted({t["machine"] for t in timings.values() if t["machine"]}) or [machine]
-    curricula = [(timings[p.key]["train_s"] or 0) + timings[p.key]["eval_s"] for p in done if n_stages(p) > 1]
+    curricula = [s for _, s in _finished_curricula(points, timings)]
     longest = f"; the longest curriculum trial took {max(curricula) / 60:.0f} min" if curricula else ""
     threads = sorted({point_args(p).torch_threads for p in points})
     widths = sorted({worker_count(point_args(p)) for p in points})
@@ -330,12 +344,10 @@ def wall_summary(points: Sequence[Point], timings: dict[str, dict[str, Any]], wa
 def curriculum_wall(points: Sequence[Point], timings: dict[str, dict[str, Any]]) -> str | None:
     """How many finished curriculum trials kept within :data:`CURRICULUM_MINUTES`, naming those that did not
     (None while none has finished)."""
-    minutes = [(p, ((t["train_s"] or 0) + t["eval_s"]) / 60) for p in points
-               if n_stages(p) > 1 and (t := timings[p.key])["status"] == "done"]
+    minutes = [(p, s / 60) for p, s in _finished_curricula(points, timings)]
     if not minutes:
         return None
-    over = [f"{task_of(p)} {p.label} {p.scenario} seed {p.seed} {m:.0f} min" for p, m in minutes
-            if m > CURRICULUM_MINUTES]
+    over = [f"{_trial_name(p)} {m:.0f} min" for p, m in minutes if m > CURRICULUM_MINUTES]
     return (f"Wall time: {len(minutes) - len(over)} of {len(minutes)} finished curriculum trials took <= "
             f"{CURRICULUM_MINUTES:.0f} min (training and the study's evaluations, each beside another trial on the "
             "machine's cores)" + (f"; over it: {', '.join(over)}." if over else "."))
