@@ -308,13 +308,16 @@ PAPER_PPO = dict(
 # fine-tuned from 2v3 stayed at 89-93 % on 3v5 whatever the stage budget, critic or view, and the 3v5-first pair
 # reached 94-96 % there and 98-99 % at 5v8 on 3 of 3 seeds; its first stage at 3M env steps instead of 2M gave
 # 96.7-98.0 % at 3v5 on 3 seeds (docs/cli.md, "The 3v5-first defender-attacker preset"), with the training SR still
-# rising at 3M on every seed, so it trains 4M (seed 1 in the study: 96.7 -> 98.0 % at 3v5). Sizes in between and
-# beyond are tested, not trained.
+# rising at 3M on every seed, so it trains 4M (seed 1 in the study: 96.7 -> 98.0 % at 3v5). It keeps the paper's LSTM
+# summary where the task's default run takes a mean: through this curriculum the mean was behind on 2 of 2 seeds at
+# 3v5 (97.8 / 97.0 against 98.6 / 98.0 %), 2v3 and 2v4 (docs/cli.md). Sizes in between and beyond are tested, not
+# trained.
 CPU_CURRICULA: dict[str, dict[str, str | int]] = {
     "predator-prey": dict(curriculum="5v2,10v4+5v2,15v5+5v2", stage_steps="1600000,307200,307200",
                           stage_learning_rates="1e-3,3e-4,3e-4", workers=2),
     "defender-attacker": dict(curriculum="3v5,3v5+2v3", stage_steps="4000000,307200",
-                              stage_learning_rates="1e-3,3e-4", workers=2, nearest_allies=2, nearest_opponents=5),
+                              stage_learning_rates="1e-3,3e-4", workers=2, nearest_allies=2, nearest_opponents=5,
+                              opponent_summary="lstm"),
 }
 
 PRESETS: dict[str, dict] = {

@@ -98,7 +98,7 @@ class Settings:
         policy's locality keeps; ``"all"``, every teammate and opponent of the training scenario (only the value
         function, which plays no part at test time; in a curriculum its slots grow with the stages)
     :param opponent_summary: ``"lstm"`` (the paper's, over the opponents nearest first) or ``"mean"`` (a projected
-        mean over the kept opponents; predator-prey's tuned value, :data:`TASK_SETTINGS`)
+        mean over the kept opponents, the tuned value on both tasks: :data:`TUNED`)
     :param relation_residual: the opponent relation graph adds each opponent's own encoding to its message
     :param nearest_allies: locality: each agent reasons over and hears only this many nearest teammates
         (``None``: every teammate, the paper's form; defender-attacker's tuned value is 1, :data:`TASK_SETTINGS`);
@@ -132,7 +132,7 @@ class Settings:
     share_extractor: bool = False
     critic: Literal["graph", "transfer", "mlp"] = "mlp"
     critic_view: Literal["policy", "all"] = "policy"
-    opponent_summary: Literal["lstm", "mean"] = "lstm"
+    opponent_summary: Literal["lstm", "mean"] = "mean"
     relation_residual: bool = True
     nearest_allies: int | None = 4
     nearest_opponents: int | None = 3
@@ -148,10 +148,17 @@ class Settings:
 
 
 TUNED = Settings()
-"""The tuned settings both tasks share; :func:`tuned` adds each task's own (:data:`TASK_SETTINGS`)."""
+"""The tuned settings both tasks share; :func:`tuned` adds each task's own (:data:`TASK_SETTINGS`). Both tasks
+summarise their opponents with a mean instead of the paper's LSTM. Predator-prey: on 3 of 3 seeds it was ahead at 5v2
+(97.6 % mean against 95.3) and on 10v4 / 15v5 / 20v6 zero-shot (97.2 / 98.5 / 99.5 against 93.6 / 96.7 / 97.9).
+Defender-attacker: in the paper study (docs/RESULTS.md), 3 seeds, the 2v3 policies tested unchanged on 3v5 / 5v8 /
+7v10 won 91.8 / 95.3 / 98.5 % with the mean against 92.1 / 93.4 / 97.6 with the LSTM, and stayed at or above the MLP
+baseline's zero-shot on all 9 (seed, size) pairs, where the LSTM fell under it once (seed 2 at 7v10, also on 5000 more
+episodes); at 2v3 itself the mean was 96.6 against the LSTM's 97.2, within the seed spread. Its CPU curriculum keeps
+the LSTM (``rgr_cli.config.CPU_CURRICULA``), ahead there on 2 of 2 seeds (docs/cli.md)."""
 
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
-    "predator-prey": dict(nearest_opponents=2, opponent_summary="mean"),
+    "predator-prey": dict(nearest_opponents=2),
     "defender-attacker": dict(nearest_allies=1),
 }
 """The settings where a task's tuned value differs from :data:`TUNED`. Predator-prey keeps its 2 nearest prey: at 5v2
@@ -161,12 +168,19 @@ at 2v3. Defender-attacker hears its 1 nearest teammate: at 2v3 that is bit-for-b
 1 teammate), and tested unchanged on bigger teams each agent then sees as many teammates as it trained with; the 2v3
 policies of 3 seeds won more on 3v5 / 5v8 / 7v10 with 1 than with 4 (docs/cli.md, "The locality of the training
 team"). The rule of both tasks: locality = the training scenario's own counts (5v2: 4 teammates, 2 prey; 2v3: 1
-teammate, 3 attackers). Predator-prey summarises its opponents with a mean instead of the LSTM: on 3 of 3 seeds it
-was ahead at 5v2 (97.6 % mean against 95.3) and on 10v4 / 15v5 / 20v6 zero-shot (97.2 / 98.5 / 99.5 against 93.6 /
-96.7 / 97.9); on defender-attacker the LSTM stays, ahead at 2v3 on 3 of 3 seeds (96.6 against 95.2) with no
-consistent order on bigger teams (README, "The default run")."""
+teammate, 3 attackers)."""
 TASK_SPECIFIC: tuple[str, ...] = tuple(sorted({name for overrides in TASK_SETTINGS.values() for name in overrides}))
 """The names of the settings that depend on the task."""
+OPPONENT_GRAPH_SETTINGS: tuple[str, ...] = ("lstm_dim", "opponent_summary", "relation_residual")
+"""The settings that only the opponent relation graph reads: TRANSFER and the MLP build and train the same policy
+whatever they are (tested), so a run of those methods recorded with other values of them stands for one with these."""
+
+
+def unused_settings(method: str) -> tuple[str, ...]:
+    """The names of the :class:`Settings` that ``method``'s policy never reads (:data:`OPPONENT_GRAPH_SETTINGS` for the
+    methods without the opponent graph)."""
+    _check_choice("method", method, METHODS)
+    return () if method == "cpf-rgr" else OPPONENT_GRAPH_SETTINGS
 
 
 def tuned(task: str) -> Settings:

@@ -56,7 +56,8 @@ def test_cpu_presets_parse_and_validate(task):
     # The task's own tuned settings but the locality, which follows stage 1's team.
     locality = (first[0].n_agents - 1, first[0].n_opponents) if task == "defender-attacker" else (4, 2)
     assert (args.nearest_allies, args.nearest_opponents) == locality
-    assert args.opponent_summary == train_defaults(task).opponent_summary
+    # Predator-prey's curriculum takes the task's summary (a mean); defender-attacker's pins the paper's LSTM.
+    assert args.opponent_summary == ("lstm" if task == "defender-attacker" else train_defaults(task).opponent_summary)
     # An explicit option still wins over the preset.
     steps = ",".join(["64"] * len(mixes))
     assert parse_train(["--preset", f"cpu-{task}", "--stage-steps", steps, "--n-envs", "32"]).args.stage_steps == steps

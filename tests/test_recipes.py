@@ -43,9 +43,9 @@ def test_train_args_defaults_are_the_tuned_settings():
 @pytest.mark.parametrize("argv", [["--task", "defender-attacker"], ["--task=defender-attacker", "--seed", "3"],
                                   ["--method", "transfer", "--task", "defender-attacker"]])
 def test_task_specific_defaults_follow_the_task(argv):
-    """--task picks the task's tuned settings (4 nearest teammates, 2 nearest prey and a mean summary; 1 nearest
-    teammate, 3 nearest attackers and the LSTM); an explicit option wins."""
-    assert recipes.TASK_SPECIFIC == ("nearest_allies", "nearest_opponents", "opponent_summary")
+    """--task picks the task's tuned settings (4 nearest teammates, 2 nearest prey; 1 nearest teammate, 3 nearest
+    attackers; a mean summary on both); an explicit option wins."""
+    assert recipes.TASK_SPECIFIC == ("nearest_allies", "nearest_opponents")
     args = parse_train(argv).args
     assert _settings_of(args) == _settings_of(train_defaults("defender-attacker")) == dataclasses.asdict(
         recipes.tuned("defender-attacker"))
@@ -55,9 +55,12 @@ def test_task_specific_defaults_follow_the_task(argv):
     assert parse_train([*argv, "--nearest-opponents", "1"]).args.nearest_opponents == 1
     assert parse_train(["--nearest-opponents", "None"]).args.nearest_opponents is None
     assert recipes.get("defender-attacker").settings.nearest_opponents == 3
-    assert (args.opponent_summary, parse_train([]).args.opponent_summary) == ("lstm", "mean")
-    assert parse_train([*argv, "--opponent-summary", "mean"]).args.opponent_summary == "mean"
+    assert (args.opponent_summary, parse_train([]).args.opponent_summary) == ("mean", "mean")
+    assert parse_train([*argv, "--opponent-summary", "lstm"]).args.opponent_summary == "lstm"
     assert recipes.get("predator-prey").policy_kwargs["opponent_summary"] == "mean"
+    assert recipes.get("defender-attacker").policy_kwargs["opponent_summary"] == "mean"
+    # Defender-attacker's curriculum keeps the LSTM (a preset's setting wins over the task's).
+    assert parse_train(["--preset", "cpu-defender-attacker"]).args.opponent_summary == "lstm"
     assert recipes.Recipe("predator-prey", "cpf-rgr", 5, 2, "individual").settings == recipes.tuned("predator-prey")
     # The paper presets keep the paper's form on either task.
     assert parse_train(["--preset", "paper-defender-attacker"]).args.nearest_opponents is None
@@ -167,6 +170,28 @@ def test_plain_learn_gets_train_pys_learning_rate_per_update(tmp_path):
     model.save(path)
     loaded = RGRPPO.load(path, device="cpu")
     assert loaded.learning_rate == recipe.learning_rate
+
+
+@pytest.mark.parametrize("method", ["cpf-rgr", "transfer", "mlp"])
+def test_the_opponent_graph_settings_change_nothing_without_the_opponent_graph(method):
+    """TRANSFER and the MLP train bit-for-bit the same policy whatever the opponent graph's settings (what lets the
+    sweep's archive ignore them for those methods); CPF-RGR's policy changes."""
+    assert recipes.unused_settings(method) == (() if method == "cpf-rgr" else recipes.OPPONENT_GRAPH_SETTINGS)
+    tiny = dict(n_envs=2, n_steps=4, hidden_dim=16, n_hops=1, n_minibatches=2, max_cycles=8)
+    other = dict(lstm_dim=5, opponent_summary="lstm", relation_residual=False)
+    assert all(getattr(recipes.tuned("predator-prey"), k) != v for k, v in other.items())
+    assert set(other) == set(recipes.OPPONENT_GRAPH_SETTINGS)
+
+    def trained(**settings) -> dict[str, th.Tensor]:
+        recipe = recipes.get("predator-prey", method, 3, 2, env_steps=16, **tiny, **settings)
+        model = RGRPPO(recipe.policy, envs.make_vec_env(recipe.task, **recipe.env_kwargs, seed=0),
+                       **recipe.model_kwargs, seed=0, device="cpu")
+        model.learn(recipe.total_timesteps)
+        return model.policy.state_dict()
+
+    base, changed = trained(), trained(**other)
+    same = base.keys() == changed.keys() and all(th.equal(base[k], changed[k]) for k in base)
+    assert same == (method != "cpf-rgr")
 
 
 def test_schedule_values():

@@ -592,9 +592,10 @@ def test_an_archived_trial_with_other_settings_is_refused_and_nothing_is_restore
                str(archive), *SMOKE_TRAIN]
     points = {p.key: p for p in study_points(*parse_sweep(command), tmp_path / "study")}
     # The curriculum trial as a changed preset would have trained it (another epoch count, one evaluation less);
-    # the transfer trial as the study trains it now.
+    # the transfer trial as the study trains it now but for settings only the opponent graph reads (it has none).
+    unread = {"opponent_summary": "lstm", "lstm_dim": 5}
     for key, change, evaluations in (("predator-prey__cpf-rgr__3v1-3v2-4v2__0", {"n_epochs": 3}, ("unseen",)),
-                                     ("predator-prey__transfer__3v1-3v2-4v2__0", {}, ())):
+                                     ("predator-prey__transfer__3v1-3v2-4v2__0", unread, ())):
         kept, point = archive / key, points[key]
         (kept / "eval").mkdir(parents=True)
         runs.save_config(kept, dataclasses.replace(point_args(point), **change), key)
@@ -608,5 +609,5 @@ def test_an_archived_trial_with_other_settings_is_refused_and_nothing_is_restore
     assert len(lines) == 1 and lines[0].startswith("error: --archive "), done.stderr
     assert "trial predator-prey__cpf-rgr__3v1-3v2-4v2__0 was trained with other settings" in lines[0]
     assert "--n-epochs 3 (now 4)" in lines[0] and "evaluations unseen" in lines[0]
-    assert "transfer" not in lines[0]
+    assert "transfer" not in lines[0] and "more archived trials" not in lines[0]
     assert not (tmp_path / "study").exists(), "a refused archive must restore nothing"

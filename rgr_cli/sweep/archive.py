@@ -27,6 +27,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from sb3_rgr import recipes
+
 from .. import runs
 from ..errors import CLIError
 from .config import REFERENCES_FILE, SWEEP_FILE, WALL_FILE, Evaluation, Point, point_args
@@ -98,9 +100,10 @@ def archived_differences(point: Point, source: Path) -> list[str]:
     (now value)``) and evaluations; empty when it can stand for the trial."""
     archived, _ = runs.load_config(source)
     now = point_args(point)
+    ignored = (*IGNORED_OPTIONS, *recipes.unused_settings(now.method))
     differences = [f"--{f.name.replace('_', '-')} {getattr(archived, f.name)} (now {getattr(now, f.name)})"
                    for f in dataclasses.fields(now)
-                   if f.name not in IGNORED_OPTIONS and getattr(archived, f.name) != getattr(now, f.name)]
+                   if f.name not in ignored and getattr(archived, f.name) != getattr(now, f.name)]
     trial = json.loads((source / TRIAL_FILE).read_text())
     evaluations = {Evaluation(*e) for e in trial["evaluations"]} ^ {Evaluation(*e) for e in point.evaluations}
     if evaluations:
