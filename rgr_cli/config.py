@@ -218,8 +218,8 @@ class TrainArgs:
     stage starts from the value function the last one ended with); the policy's view is not changed."""
     opponent_summary: Literal["lstm", "mean"] = _TUNED.opponent_summary
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
-    opponents (nearest first; defender-attacker's default) or mean (a projected mean over the kept alive opponents;
-    predator-prey's default, ahead of the LSTM there at 5v2 and on bigger teams on 3 seeds)."""
+    opponents (nearest first; the paper presets and --preset cpu-defender-attacker) or mean (a projected mean over the
+    kept alive opponents; both tasks' default: ahead of the LSTM on bigger teams zero-shot, 3 seeds each)."""
     relation_residual: bool = _TUNED.relation_residual
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
     LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the

@@ -528,6 +528,15 @@ def test_study_report_takes_a_trials_budgets_from_what_it_ran(tmp_path):
     assert f"3v5 (1,000,000) -> 3v5+2v3 ({int(last):,})" in budget_words(points[0])
     text = setting_differences(points)
     assert "(1,000,000)" in text and f"({int(first):,})" in text and "its trials differ" in text
+    # Defender-attacker's curriculum keeps the paper's LSTM where its default run takes a mean: both are named.
+    assert "defender-attacker trains on the team reward and summarises the opponents with the paper's LSTM" in text
+    assert "mean" not in text
+    default_run = next(p for p in study_points(args, train_argv, tmp_path / "paper")
+                       if p.key.startswith("defender-attacker__cpf-rgr__default-run"))
+    Path(default_run.run_dir).mkdir(parents=True)
+    runs.save_config(Path(default_run.run_dir), point_args(default_run), "default run")
+    text = setting_differences([*points, default_run])
+    assert "LSTM, nearest first (its default run trials: a projected mean" in text
 
 
 def test_study_report_names_the_curriculum_trials_over_the_wall_bound(tmp_path):
@@ -578,6 +587,28 @@ def test_study_report_names_the_learning_rate_schedule():
         "lr 0.001, linearly down to 0"
     assert _lr_words({"learning_rate": 1e-3, "lr_schedule": "linear", "lr_decay_from": 0.5}) == \
         "lr 0.001 for the first 50% of each stage, then linearly down to 0"
+
+
+def test_a_resumed_study_keeps_its_saved_trials_and_names_the_ones_it_would_build_today(tmp_path, capsys):
+    from rgr_cli.sweep.config import parse_sweep, save_points, save_sweep
+    from rgr_cli.sweep.runner import sweep_points
+    from rgr_cli.sweep.study import study_points
+
+    command = ["--study", "smoke", "--seeds", "0", "--root", str(tmp_path), "--name", "study", *SMOKE_TRAIN]
+    root = tmp_path / "study"
+    args, train_argv = parse_sweep(command)
+    built = study_points(args, train_argv, root)
+    save_sweep(root, args, train_argv)
+    resume = ["--root", str(tmp_path), "--name", "study", "--resume"]
+    # Saved before a change that added a trial: the saved ones run, the new one is named.
+    save_points(root, built[1:])
+    resumed = sweep_points(*parse_sweep(resume), root)
+    assert [p.key for p in resumed] == [p.key for p in built[1:]]
+    err = capsys.readouterr().err
+    assert f"keeps the {len(built) - 1} trials" in err and f"1 others ({built[0].key})" in err and "0 of them" in err
+    save_points(root, built)
+    sweep_points(*parse_sweep(resume), root)
+    assert capsys.readouterr().err == ""
 
 
 def test_an_archived_trial_with_other_settings_is_refused_and_nothing_is_restored(tmp_path):

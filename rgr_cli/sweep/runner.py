@@ -19,6 +19,7 @@ from typing import Any
 from ..config import Scenario
 from ..errors import CLIError
 from .config import (
+    POINTS_FILE,
     REFERENCES_FILE,
     SEARCH_SPACE,
     SWEEP_FILE,
@@ -186,8 +187,20 @@ def sweep_points(args: SweepArgs, train_argv: list[str], root: Path) -> list[Poi
         return grid(args, train_argv, root)
     from .study import study_points
 
+    built = study_points(args, train_argv, root)
     saved = load_points(root) if args.resume else None
-    return saved if saved is not None else study_points(args, train_argv, root)
+    if saved is None:
+        return built
+    new = sorted({p.key for p in built} - {p.key for p in saved})
+    gone = sorted({p.key for p in saved} - {p.key for p in built})
+    if new or gone:
+        # Kept on purpose (a preset edited mid-study must not drop trials already run), but never silently.
+        print(f"note: --resume keeps the {len(saved)} trials this study saved; built today it would train "
+              f"{len(new)} others ({', '.join(new[:3])}{', ...' if len(new) > 3 else ''}) instead of {len(gone)} of "
+              f"them ({', '.join(gone[:3])}{', ...' if len(gone) > 3 else ''}). To run today's study, move "
+              f"{root / TUNE_DIR}, {root / POINTS_FILE} and {root / SWEEP_FILE} aside and start it without --resume: "
+              "finished run folders are kept", file=sys.stderr, flush=True)
+    return saved
 
 
 def write_tables(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:

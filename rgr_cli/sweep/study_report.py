@@ -493,11 +493,11 @@ def budget_words(point: Point) -> str:
 
 def setting_differences(points: Sequence[Point]) -> str:
     """How the study's CPF-RGR trials differ from the paper's setting, read from the configs they recorded."""
-    configs = {}
+    configs, default_runs = {}, {}
     for p in points:
-        config = trial_config(p) if p.method == "cpf-rgr" and not p.variant else None
+        config = trial_config(p) if p.method == "cpf-rgr" and p.variant in ("", DEFAULT_RUN) else None
         if config is not None:
-            configs.setdefault(task_of(p), config)
+            (default_runs if p.variant else configs).setdefault(task_of(p), config)
     curricula: dict[str, list[str]] = {}
     for p in points:
         if not p.variant:
@@ -511,6 +511,9 @@ def setting_differences(points: Sequence[Point]) -> str:
         reward = c.get("reward") or TASK_REWARDS[task]
         credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
         summary = SUMMARY_WORDS[c.get("opponent_summary", "lstm")]
+        own = default_runs.get(task, c).get("opponent_summary", "lstm")
+        if own != c.get("opponent_summary", "lstm"):
+            summary += f" (its {DEFAULT_RUN} trials: {SUMMARY_WORDS[own]})"
         parts.append(f"{task} trains on the {credit} and summarises the opponents with {summary}")
     parts.append("entity rows that carry distance and direction")
     if configs:
