@@ -415,10 +415,10 @@ def test_paper_study_trains_every_method_and_seed_through_the_presets(tmp_path):
         # Every ablation changes the task's default (the summary one swaps the summary the task trains with).
         fields = [flag[2:].replace("-", "_") for flag in dict(ABLATIONS)[p.variant][::2]]
         assert any(getattr(trial, f) != getattr(train_defaults(task), f) for f in fields)
-    summaries = {"predator-prey": "paper LSTM", "defender-attacker": "mean summary"}
-    common = ("no intrinsic reward", "intrinsic sign +1", "no prediction loss")
+    # Both tasks default to the mean summary, so both train the paper's LSTM as the summary ablation.
+    common = ("no intrinsic reward", "intrinsic sign +1", "no prediction loss", "paper LSTM")
     assert {(p.key.split("__")[0], p.variant, p.seed) for p in ablations} == {
-        (t, v, s) for t in tasks for v in (*common, summaries[t]) for s in (0, 1, 2)}
+        (t, v, s) for t in tasks for v in common for s in (0, 1, 2)}
 
     # The trials as built are what a resumed study runs, whatever the presets say by then.
     save_points(tmp_path / "paper", points)
