@@ -219,7 +219,8 @@ class TrainArgs:
     opponent_summary: Literal["lstm", "mean"] = _TUNED.opponent_summary
     """cpf-rgr: how the opponent relation graph's output is summarised per agent: the paper's LSTM over the
     opponents (nearest first; the paper presets and --preset cpu-defender-attacker) or mean (a projected mean over the
-    kept alive opponents; both tasks' default: ahead of the LSTM on bigger teams zero-shot, 3 seeds each)."""
+    kept alive opponents; both tasks' default: zero-shot on bigger teams ahead of the LSTM on predator-prey, and at or
+    above the MLP baseline on every seed and size on defender-attacker, 3 seeds each)."""
     relation_residual: bool = _TUNED.relation_residual
     """cpf-rgr: the opponent relation graph adds each opponent's own encoding back to its aggregated message, so the
     LSTM and the predictor see every opponent's own state from the first update (--no-relation-residual: the

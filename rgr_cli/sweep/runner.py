@@ -196,11 +196,15 @@ def sweep_points(args: SweepArgs, train_argv: list[str], root: Path) -> list[Poi
     if new or gone:
         # Kept on purpose (a preset edited mid-study must not drop trials already run), but never silently.
         print(f"note: --resume keeps the {len(saved)} trials this study saved; built today it would train "
-              f"{len(new)} others ({', '.join(new[:3])}{', ...' if len(new) > 3 else ''}) instead of {len(gone)} of "
-              f"them ({', '.join(gone[:3])}{', ...' if len(gone) > 3 else ''}). To run today's study, move "
+              f"{_counted(new, 'others')} instead of {_counted(gone, 'of them')}. To run today's study, move "
               f"{root / TUNE_DIR}, {root / POINTS_FILE} and {root / SWEEP_FILE} aside and start it without --resume: "
               "finished run folders are kept", file=sys.stderr, flush=True)
     return saved
+
+
+def _counted(keys: list[str], noun: str, shown: int = 3) -> str:
+    """``"N noun (first keys, ...)"``."""
+    return f"{len(keys)} {noun} ({', '.join(keys[:shown])}{', ...' if len(keys) > shown else ''})"
 
 
 def write_tables(args: SweepArgs, train_argv: list[str], points: list[Point], root: Path, wall: float) -> None:

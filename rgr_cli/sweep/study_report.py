@@ -510,9 +510,9 @@ def setting_differences(points: Sequence[Point]) -> str:
     for task, c in configs.items():
         reward = c.get("reward") or TASK_REWARDS[task]
         credit = INDIVIDUAL_WORDS if reward == "individual" else "team reward"
-        summary = SUMMARY_WORDS[c.get("opponent_summary", "lstm")]
-        own = default_runs.get(task, c).get("opponent_summary", "lstm")
-        if own != c.get("opponent_summary", "lstm"):
+        form = c.get("opponent_summary", "lstm")
+        summary = SUMMARY_WORDS[form]
+        if (own := default_runs.get(task, c).get("opponent_summary", "lstm")) != form:
             summary += f" (its {DEFAULT_RUN} trials: {SUMMARY_WORDS[own]})"
         parts.append(f"{task} trains on the {credit} and summarises the opponents with {summary}")
     parts.append("entity rows that carry distance and direction")
