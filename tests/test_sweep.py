@@ -1,4 +1,4 @@
-"""sweep.py as a user runs it: a tiny grid on a local Ray with 2 CPUs, the same grid killed and resumed, a tiny
+"""sweep.py as a user runs it: a tiny grid on a local Ray with 2 CPUs, killed mid-sweep and resumed, a tiny
 search, and bad inputs refused in one line."""
 
 from __future__ import annotations
@@ -60,13 +60,13 @@ def trial_dirs(folder: Path) -> list[Path]:
     return sorted(d for d in folder.iterdir() if d.is_dir() and d.name.startswith("predator-prey__"))
 
 
-def check_exact_budgets(folder: Path) -> None:
+def check_exact_budgets(folder: Path, budget: int = BUDGET) -> None:
     dirs = trial_dirs(folder)
     assert [d.name for d in dirs] == ["predator-prey__mlp__5v2__0", "predator-prey__mlp__5v2__1"]
     for d in dirs:
-        assert read_trainer_state(d / "model.zip")["steps"] == BUDGET
+        assert read_trainer_state(d / "model.zip")["steps"] == budget
         steps = [int(line.split(",")[0]) for line in (d / "progress.csv").read_text().splitlines()[1:]]
-        assert steps == list(range(128, BUDGET + 1, 128)), f"{d.name}: {steps}"
+        assert steps == list(range(128, budget + 1, 128)), f"{d.name}: {steps}"
 
 
 def check_aggregate(folder: Path) -> None:
@@ -84,31 +84,14 @@ def check_aggregate(folder: Path) -> None:
 
 
 @pytest.mark.slow
-def test_tiny_grid_runs_two_trials_at_a_time_and_aggregates(tmp_path):
-    done = sweep(*GRID, "--root", str(tmp_path), "--name", "grid", *TINY)
-    assert done.returncode == 0, done.stderr[-3000:]
-    folder = tmp_path / "grid"
-    check_exact_budgets(folder)
-    check_aggregate(folder)
-    assert "2 trials on Ray (2 CPUs, 1 per trial)" in done.stdout
-    assert "MLP 5v2 seed 1" in done.stdout and f"{BUDGET:,}/{BUDGET:,} env steps" in done.stdout
-    # Both trials were running at once at some moment of the live view.
-    tables = done.stdout.split(" sweep: 2 trials")
-    assert any(t.count("running") == 2 for t in tables), done.stdout
-    # A finished sweep resumed does nothing but rebuild its table.
-    again = sweep("--root", str(tmp_path), "--name", "grid", "--resume")
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "all 2 trials have finished" in again.stdout
-    check_exact_budgets(folder)
-
-
-@pytest.mark.slow
-def test_sigkill_mid_sweep_then_resume_ends_every_trial_on_its_budget(tmp_path):
+def test_a_tiny_grid_killed_mid_sweep_resumes_two_trials_at_a_time_to_their_budgets_and_aggregates(tmp_path):
     folder = tmp_path / "killed"
-    log = open(tmp_path / "first.log", "w")  # noqa: SIM115 - closed below
+    budget = BUDGET * 4
+    log_path = tmp_path / "first.log"
+    log = open(log_path, "w")  # noqa: SIM115 - closed below
     # start_new_session: the kill takes the driver and every Ray process it started, as a crash of the machine would.
     proc = subprocess.Popen([sys.executable, "sweep.py", *GRID, "--root", str(tmp_path), "--name", "killed",
-                             *TINY[:2], str(BUDGET * 4), *TINY[3:]], cwd=ROOT, env=_env(), stdout=log,
+                             *TINY[:2], str(budget), *TINY[3:]], cwd=ROOT, env=_env(), stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:
@@ -116,10 +99,14 @@ def test_sigkill_mid_sweep_then_resume_ends_every_trial_on_its_budget(tmp_path):
                 and len(trial_dirs(folder)) == 2:
             break
         time.sleep(0.2)
-    assert proc.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+    assert proc.poll() is None, log_path.read_text()[-3000:]
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     log.close()
+    first = log_path.read_text()
+    assert "2 trials on Ray (2 CPUs, 1 per trial)" in first
+    # Both trials were running at once at some moment of the live view.
+    assert any(t.count("running") == 2 for t in first.split(" sweep: 2 trials")), first[-3000:]
     assert not (folder / "results.json").exists()
     unfinished = [d for d in trial_dirs(folder) if not (d / "model.zip").exists()]
     assert unfinished, "the sweep finished before it was killed; the test needs a longer budget"
@@ -130,13 +117,15 @@ def test_sigkill_mid_sweep_then_resume_ends_every_trial_on_its_budget(tmp_path):
     done = sweep("--root", str(tmp_path), "--name", "killed", "--resume")
     assert done.returncode == 0, done.stderr[-3000:]
     assert float((folder / "wall_s.txt").read_text()) > killed_wall
-    for d in trial_dirs(folder):
-        assert read_trainer_state(d / "model.zip")["steps"] == BUDGET * 4
-        steps = [int(line.split(",")[0]) for line in (d / "progress.csv").read_text().splitlines()[1:]]
-        assert steps == list(range(128, BUDGET * 4 + 1, 128)), f"{d.name}: {steps}"
+    check_exact_budgets(folder, budget)
+    check_aggregate(folder)
+    assert "MLP 5v2 seed 1" in done.stdout and f"{budget:,}/{budget:,} env steps" in done.stdout
     assert any("resumed 5v2" in (folder / f"{d.name}.log").read_text() for d in unfinished)
-    rows = json.loads((folder / "results.json").read_text())
-    assert [(r["method"], r["seed"]) for r in rows][:3] == [("mlp", 0), ("mlp", 1), ("mlp", "mean")]
+    # A finished sweep resumed does nothing but rebuild its table.
+    again = sweep("--root", str(tmp_path), "--name", "killed", "--resume")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "all 2 trials have finished" in again.stdout
+    check_exact_budgets(folder, budget)
 
 
 def test_wall_clock_adds_this_process_to_the_earlier_ones_and_saves_as_it_goes(tmp_path, monkeypatch):
