@@ -40,6 +40,8 @@ class BatchedTask:
 
     entity_extras = 0
     """Task columns after the layout's entity columns (see :meth:`_entity_extras`)."""
+    opponents_win_time_outs = True
+    """Whether a time-out is the opponents' win (prey that survive) or a draw (attackers that missed the base)."""
 
     def __init__(self, config: TaskConfig, n_envs: int = 1) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
@@ -106,8 +108,10 @@ class BatchedTask:
             shape or value raises ``ValueError``
         :return: ``reward`` per agent ``(E, N)`` (see :attr:`TaskConfig.reward`), ``opponent_reward`` per opponent
             ``(E, M)`` (:meth:`opponent_outcomes` plus the opposite of the team shaping, 0 for an opponent removed
-            before this step) and per-environment arrays ``terminated``, ``truncated``, ``success``, ``failure``,
-            ``captures`` (opponents removed this step) and ``alive`` (opponents left)
+            before this step) and per-environment arrays ``terminated``, ``truncated``, ``success`` (the team won),
+            ``failure`` (the task failed for the team: an attacker at the base), ``opponent_success`` (the opponents
+            won: ``failure``, or a time-out where :attr:`opponents_win_time_outs`), ``captures`` (opponents removed this
+            step) and ``alive`` (opponents left)
         """
         cfg = self.config
         individual = cfg.reward == "individual"
@@ -167,6 +171,7 @@ class BatchedTask:
             "truncated": truncated,
             "success": success,
             "failure": failure,
+            "opponent_success": failure | (truncated & self.opponents_win_time_outs),
             "captures": captures,
             "alive": n_alive,
         }

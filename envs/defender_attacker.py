@@ -23,6 +23,7 @@ class DefenderAttackerTask(BatchedTask):
 
     config: DefenderAttackerConfig
     entity_extras = 1  # layout.BASE_DIST: every teammate's and attacker's distance to the base
+    opponents_win_time_outs = False  # the attackers win by reaching the base; a time-out is a draw
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

@@ -25,8 +25,6 @@ from .parallel_env import game_info
 from .render import render_frame
 from .tasks import get_task, make_config
 
-OPPONENT_PREFIX = {"predator-prey": "prey", "defender-attacker": "attacker"}
-"""Agent name prefix of each task's opponents."""
 VERSION = 0
 """Version of the two-teams environments, the ``_v0`` of their names."""
 
@@ -56,7 +54,7 @@ class TwoTeamsParallelEnv(ParallelEnv):
         self._pending_seed = seed
         N, M = self.config.n_agents, self.config.n_opponents
         self.team_agents = [f"{spec.agent_prefix}_{i}" for i in range(N)]
-        self.opponent_agents = [f"{OPPONENT_PREFIX[spec.name]}_{j}" for j in range(M)]
+        self.opponent_agents = [f"{spec.opponent_prefix}_{j}" for j in range(M)]
         self.possible_agents = self.team_agents + self.opponent_agents
         self.agents: list[str] = []
         dims = {"self_dim": self._task.self_dim, "entity_dim": self._task.entity_dim}

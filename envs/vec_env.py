@@ -6,7 +6,7 @@ Both give one VecEnv row per agent, team-contiguous (``[env0: agent0..N-1, env1:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -19,35 +19,63 @@ from sb3_rgr import layout
 from .actions import N_ACTIONS, validate_actions
 from .parallel_env import AdversarialParallelEnv
 from .render import render_frame
+from .scripted import greedy_actions
 from .tasks import get_task, make_config
 
 BACKENDS = ("native", "supersuit")
 
+SidePolicy = Callable[[dict[str, np.ndarray]], np.ndarray]
+"""A policy that plays one side inside the env: a batch of that side's layout observations (every game's rows,
+game-contiguous) to one move per row; e.g. :class:`sb3_rgr.frozen.FrozenPolicy`."""
+
 
 class NativeVecEnv(VecEnv):
-    """All environments of a task stepped by one batched call.
+    """All environments of a task stepped by one batched call, the rows those of the side that learns.
+
+    By default the rows are the task's team (predators, defenders) and the opponents follow their scripted rule.
+    ``learner`` names the side whose agents are the rows (``"prey"``, ``"attackers"``: ``n_envs * n_opponents``
+    rows, observations of :meth:`~envs.core.BatchedTask.observe_opponents`, rewards ``opponent_reward``);
+    ``opponent_policy`` plays the other side, inside the step and batched over every game (``None``: the scripted
+    rule, the prey's repulsion or the attackers' velocity obstacles, or for the team the greedy pursuit of
+    :func:`envs.scripted.greedy_actions`).
+
+    Every row's info holds the game's ``captures`` and ``opponents_alive`` (the task's opponents, whichever side
+    learns) and, when an episode ends, ``is_success``: the learner's side won (the team: every opponent removed; the
+    prey: one survives the time limit; the attackers: one reached the base). With the opponents as learners every
+    info also holds ``in_play``: ``False`` for a removed opponent until its game resets; its observation and reward
+    are zero (:class:`sb3_rgr.RGRPPO` leaves such rows out of its losses).
 
     :param task: task name
-    :param n_envs: number of environments (games); the VecEnv has ``n_envs * n_agents`` rows
+    :param n_envs: number of environments (games)
     :param render_mode: ``None`` or ``"rgb_array"`` (``render()`` draws environment 0)
+    :param learner: the side of the rows, one of the task's ``sides`` (``None``: the team)
+    :param opponent_policy: plays the other side (``None``: its scripted rule)
     :param options: task options
     """
 
-    def __init__(self, task: str, n_envs: int, render_mode: str | None = None, **options) -> None:
+    def __init__(self, task: str, n_envs: int, render_mode: str | None = None, learner: str | None = None,
+                 opponent_policy: SidePolicy | None = None, **options) -> None:
         spec = get_task(task)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.learner = spec.sides[0] if learner is None else learner
+        env_name = spec.side_env_name(self.learner)  # raises for a side the task does not have
         self.config = make_config(task, **options)
         self.task = spec.task_cls(self.config, n_envs)
-        self.n_envs, self.n_agents = self.task.n_envs, self.config.n_agents
+        self.team_learns = self.learner == spec.sides[0]
+        self.opponent_policy = opponent_policy
+        n, m = self.config.n_agents, self.config.n_opponents
+        self.n_envs, self.n_agents = self.task.n_envs, (n if self.team_learns else m)
         obs_space = layout.make_space(
-            self.n_agents, self.config.n_opponents, self_dim=self.task.self_dim, entity_dim=self.task.entity_dim
+            self.n_agents, m if self.team_learns else n, self_dim=self.task.self_dim, entity_dim=self.task.entity_dim
         )
         self.render_mode = render_mode
         super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))
-        # The versioned env name, as the PettingZoo env's: RGRPPO saves it, so a bare model file names its task.
-        self.metadata = {**self.metadata, "name": spec.env_name}
+        # The versioned env name of the rows' side: RGRPPO saves it, so a bare model file names its task and side.
+        self.metadata = {**self.metadata, "name": env_name}
+        self._task_name = spec.name
         self._actions: np.ndarray | None = None
+        self._pending = False
         self._game_seeds: list[int | None] = [None] * self.n_envs
 
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -64,20 +92,55 @@ class NativeVecEnv(VecEnv):
         self._game_seeds = [None] * self.n_envs
         self.task.reset(np.arange(self.n_envs))
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self.task.observe()
+        return self.observe()
 
-    def step_async(self, actions: np.ndarray) -> None:
-        self._actions = validate_actions(actions, self.num_envs).reshape(self.n_envs, self.n_agents)
+    def observe(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
+        """The learner's observations of the given games (rows game-contiguous), as ``reset`` and ``step`` give them."""
+        return self.task.observe(envs) if self.team_learns else self.task.observe_opponents(envs)
+
+    def step_games(self, actions: np.ndarray | None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """One step of every game with the learner's ``actions`` ``(E, rows)``, without the automatic reset of
+        ``step``: the task's step arrays (:meth:`~envs.core.BatchedTask.step`), the learner's rewards ``(E, rows)``
+        and its side's wins ``(E,)``. ``actions=None`` lets the opponents' rows follow their scripted rule (a
+        reference from their side)."""
+        if self.team_learns:
+            moves = None
+            if self.opponent_policy is not None:
+                moves = self._other_side(self.opponent_policy(self.task.observe_opponents()), self.config.n_opponents)
+            out = self.task.step(actions, moves)
+            return out, out["reward"], out["success"]
+        team_obs = self.task.observe()
+        if self.opponent_policy is None:
+            team = greedy_actions(team_obs, self._task_name)
+        else:
+            team = self.opponent_policy(team_obs)
+        out = self.task.step(self._other_side(team, self.config.n_agents), actions)
+        return out, out["opponent_reward"], out["opponent_success"]
+
+    def _other_side(self, moves: np.ndarray, rows_per_game: int) -> np.ndarray:
+        """The other side's ``moves`` (one per row of its observations) as the task's ``(E, rows_per_game)``."""
+        try:
+            return validate_actions(moves, self.n_envs * rows_per_game).reshape(self.n_envs, rows_per_game)
+        except ValueError as err:
+            raise ValueError(f"opponent_policy: {err}") from None
+
+    def step_async(self, actions: np.ndarray | None) -> None:
+        """Take the rows' moves; ``None`` lets the opponents' rows follow their scripted rule (their side only)."""
+        if actions is None and self.team_learns:
+            raise ValueError("actions=None (the scripted rule) is for the opponents' rows; the team's need moves")
+        self._actions = None if actions is None else validate_actions(actions, self.num_envs).reshape(
+            self.n_envs, self.n_agents)
+        self._pending = True
 
     def step_wait(self):
-        if self._actions is None:
+        if not self._pending:
             raise RuntimeError("step_wait() without step_async()")
-        out = self.task.step(self._actions)
-        self._actions = None
-        obs = self.task.observe()
+        out, reward, win = self.step_games(self._actions)
+        self._actions, self._pending = None, False
+        obs = self.observe()
         N = self.n_agents
         done = out["terminated"] | out["truncated"]
-        rows = zip(out["alive"].tolist(), out["captures"].tolist(), out["success"].tolist())
+        rows = zip(out["alive"].tolist(), out["captures"].tolist(), win.tolist())
         games = [{"opponents_alive": a, "captures": c, "success": s} for a, c, s in rows]
         # One dict per row (callers may write into them); copying a game's dict is cheaper than building it anew.
         infos = [info.copy() for info in games for _ in range(N)]
@@ -89,7 +152,10 @@ class NativeVecEnv(VecEnv):
             last = obs if every else {k: v[rows_idx] for k, v in obs.items()}
             # list() makes the per-row views in C, several times faster than indexing row by row.
             terminal = zip(*(list(v) for v in last.values()))
-            flags = zip(np.repeat(out["truncated"][ended], N).tolist(), np.repeat(out["success"][ended], N).tolist())
+            cut = np.repeat(out["truncated"][ended], N)
+            if not self.team_learns:  # a removed opponent's own episode ended at its removal, not at the time-out
+                cut &= self.task.alive[ended].reshape(-1)
+            flags = zip(cut.tolist(), np.repeat(win[ended], N).tolist())
             keys = list(obs)
             for r, values, (truncated, success) in zip(rows_idx.tolist(), terminal, flags):
                 info = infos[r]
@@ -98,11 +164,14 @@ class NativeVecEnv(VecEnv):
                 info["is_success"] = success
             self.task.reset(ended)
             if every:
-                obs = self.task.observe()
+                obs = self.observe()
             else:
-                for k, v in self.task.observe(ended).items():
+                for k, v in self.observe(ended).items():
                     obs[k][rows_idx] = v
-        return obs, out["reward"].reshape(-1), np.repeat(done, N), infos
+        if not self.team_learns:
+            for info, in_play in zip(infos, self.task.alive.reshape(-1).tolist()):
+                info["in_play"] = in_play
+        return obs, reward.reshape(-1), np.repeat(done, N), infos
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -178,6 +247,8 @@ def make_vec_env(
     backend: str = "native",
     render_mode: str | None = None,
     monitor: bool = True,
+    learner: str | None = None,
+    opponent_policy: SidePolicy | None = None,
     **options,
 ) -> VecEnv:
     """The SB3 VecEnv of ``n_envs`` copies of ``task``, one row per agent, team-contiguous.
@@ -191,6 +262,9 @@ def make_vec_env(
         PettingZoo -> SuperSuit path)
     :param render_mode: ``None`` or ``"rgb_array"``
     :param monitor: wrap in ``VecMonitor`` (episode return/length in ``infos[i]["episode"]``)
+    :param learner: the side whose agents are the rows (``None``: the team; ``"prey"`` / ``"attackers"``: the
+        opponents, native backend only), see :class:`NativeVecEnv`
+    :param opponent_policy: plays the other side inside the env (``None``: its scripted rule; native backend only)
     :param options: task options, see :mod:`envs.config`
     """
     if backend not in BACKENDS:
@@ -202,8 +276,13 @@ def make_vec_env(
     sizes = {"n_agents": n_agents, "n_opponents": n_opponents}
     options.update({k: v for k, v in sizes.items() if v is not None})
     if backend == "native":
-        venv: VecEnv = NativeVecEnv(task, int(n_envs), render_mode=render_mode, **options)
+        venv: VecEnv = NativeVecEnv(task, int(n_envs), render_mode=render_mode, learner=learner,
+                                    opponent_policy=opponent_policy, **options)
     else:
+        spec = get_task(task)
+        if learner not in (None, spec.sides[0]) or opponent_policy is not None:
+            raise ValueError("the supersuit backend plays the team against the scripted opponents; a learning "
+                             "opponent side or an opponent policy needs backend='native'")
         venv = _supersuit_vec_env(task, int(n_envs), render_mode, **options)
     venv.seed(seed)
     return VecMonitor(venv) if monitor else venv
