@@ -16,24 +16,26 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "RGRExtractor": "sb3_rgr.extractor",
     "EntityMLPPolicy": "sb3_rgr.policies",
+    "FrozenPolicy": "sb3_rgr.frozen",
     "RGRPolicy": "sb3_rgr.policies",
     "TeamPolicy": "sb3_rgr.policies",
     "RGRPPO": "sb3_rgr.rgr_ppo",
     "TeamDictRolloutBuffer": "sb3_rgr.rgr_ppo",
     "load_into": "sb3_rgr.transfer",
 }
-_SUBMODULES = ("adapters", "distributions", "extractor", "flat", "intrinsic", "kernels", "layout", "modules",
-               "policies", "rgr_ppo", "transfer")
+_SUBMODULES = ("adapters", "distributions", "extractor", "flat", "frozen", "intrinsic", "kernels", "layout",
+               "modules", "policies", "rgr_ppo", "transfer")
 
 if TYPE_CHECKING:
     from sb3_rgr.extractor import RGRExtractor
+    from sb3_rgr.frozen import FrozenPolicy
     from sb3_rgr.policies import EntityMLPPolicy, RGRPolicy, TeamPolicy
     from sb3_rgr.rgr_ppo import RGRPPO, TeamDictRolloutBuffer
     from sb3_rgr.transfer import load_into
 
 __all__ = [
-    "RGRPPO", "EntityMLPPolicy", "RGRExtractor", "RGRPolicy", "TeamDictRolloutBuffer", "TeamPolicy", "__version__",
-    "load_into", "recipes",
+    "RGRPPO", "EntityMLPPolicy", "FrozenPolicy", "RGRExtractor", "RGRPolicy", "TeamDictRolloutBuffer", "TeamPolicy",
+    "__version__", "load_into", "recipes",
 ]
 
 

@@ -183,9 +183,21 @@ def unused_settings(method: str) -> tuple[str, ...]:
     return () if method == "cpf-rgr" else OPPONENT_GRAPH_SETTINGS
 
 
-def tuned(task: str) -> Settings:
-    """train.py's default settings on ``task``: :data:`TUNED` with the task's :data:`TASK_SETTINGS`."""
+SIDES: dict[str, tuple[str, str]] = {"predator-prey": ("predators", "prey"),
+                                     "defender-attacker": ("defenders", "attackers")}
+"""The two sides of each task, the team first (``envs.make_vec_env(..., learner=side)``)."""
+OPPONENT_SIDE_SETTINGS: dict[str, Any] = dict(nearest_allies=None, nearest_opponents=None)
+"""The opponents' side has no tuned locality of its own: every fellow opponent and every agent in view."""
+
+
+def tuned(task: str, side: str | None = None) -> Settings:
+    """train.py's default settings on ``task`` for ``side`` (``None``: the team): :data:`TUNED` with the task's
+    :data:`TASK_SETTINGS` for the team, with :data:`OPPONENT_SIDE_SETTINGS` for the opponents."""
     _check_choice("task", task, TASKS)
+    if side is not None:
+        _check_choice("side", side, SIDES[task])
+    if side not in (None, SIDES[task][0]):
+        return dataclasses.replace(TUNED, **OPPONENT_SIDE_SETTINGS)
     return dataclasses.replace(TUNED, **TASK_SETTINGS[task])
 
 

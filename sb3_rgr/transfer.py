@@ -42,25 +42,41 @@ def load_into(
     :param include_optimizer: also restore the optimizer state (only from a zip); by default the
         target keeps its fresh optimizer, as a curriculum stage starting from a loaded policy would
     """
+    optimizer_state = load_policy_state(model.policy, source, device=model.device)
+    if include_optimizer:
+        if optimizer_state is None:
+            raise ValueError("include_optimizer needs a model zip with an optimizer state")
+        model.policy.optimizer.load_state_dict(optimizer_state)
+
+
+def load_policy_state(
+    policy: th.nn.Module,
+    source: str | pathlib.Path | io.BufferedIOBase | dict[str, th.Tensor],
+    device: th.device | str = "cpu",
+) -> dict | None:
+    """Load a policy's parameters, unchanged, into ``policy`` whatever team size it was built for (the work of
+    :func:`load_into`); returns the zip's optimizer state (``None`` for a ``state_dict`` or a zip without one).
+
+    :param policy: the target policy, built with the saved policy kwargs
+    :param source: a model zip saved by SB3, or a policy ``state_dict``
+    :param device: where the zip's tensors are loaded
+    """
     optimizer_state = None
     if isinstance(source, dict):
         policy_state = source
     else:
-        data, params, _ = load_from_zip_file(source, load_data=True, device=model.device)
+        data, params, _ = load_from_zip_file(source, load_data=True, device=device)
         policy_state = params["policy"]
         optimizer_state = params.get("policy.optimizer")
-        widen = getattr(model.policy, "widen_state_dict", None)
+        widen = getattr(policy, "widen_state_dict", None)
         if widen is not None and data is not None:
             policy_state = widen(policy_state, data.get("policy_kwargs", {}))
     try:
-        model.policy.load_state_dict(policy_state, strict=True)
+        policy.load_state_dict(policy_state, strict=True)
     except RuntimeError as error:
         raise ValueError(
             "the saved parameters do not fit this model: it was built with other policy kwargs (hidden_dim, "
             "n_heads, opponent_graph, net_arch, ...). Build it with RGRPPO.load_for_env(path, env) or with the "
             f"saved policy_kwargs. PyTorch said: {error}"
         ) from error
-    if include_optimizer:
-        if optimizer_state is None:
-            raise ValueError("include_optimizer needs a model zip with an optimizer state")
-        model.policy.optimizer.load_state_dict(optimizer_state)
+    return optimizer_state

@@ -24,6 +24,7 @@ class TeamDictRolloutBufferSamples(NamedTuple):
     returns: th.Tensor
     pred_targets: th.Tensor
     pred_mask: th.Tensor
+    active: th.Tensor | None = None
 
 
 class TeamDictRolloutBuffer(DictRolloutBuffer):
@@ -36,7 +37,9 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
 
     ``batch_size`` keeps SB3's meaning, a number of agent rows, and must be a multiple of ``N``;
     a minibatch holds ``batch_size / N`` teams (the last one fewer if they do not divide evenly).
-    It also stores the prediction targets and their mask (see :func:`sb3_rgr.layout.prediction_targets`).
+    It also stores the prediction targets and their mask (see :func:`sb3_rgr.layout.prediction_targets`), and
+    which rows were in play: a row out of play (an opponent removed from its game while its game goes on) is left
+    out of the losses; while every row of a rollout is in play the minibatches carry ``active=None``.
 
     :param buffer_size: steps per env row (``n_steps``)
     :param observation_space: a Dict space of the entity layout
@@ -49,6 +52,7 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
 
     pred_targets: np.ndarray
     pred_mask: np.ndarray
+    active: np.ndarray
 
     def __init__(
         self,
@@ -68,6 +72,8 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
     def reset(self) -> None:
         self.pred_targets = np.zeros((self.buffer_size, self.n_envs, self.n_opponents, 2), dtype=np.float32)
         self.pred_mask = np.zeros((self.buffer_size, self.n_envs, self.n_opponents), dtype=np.float32)
+        self.active = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.all_active = True
         super().reset()
 
     def add(  # type: ignore[override]
@@ -75,10 +81,14 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         *args,
         pred_targets: np.ndarray | None = None,
         pred_mask: np.ndarray | None = None,
+        active: np.ndarray | None = None,
         **kwargs,
     ) -> None:
         """SB3's ``add`` plus the step's prediction targets ``(n_envs, M, 2)`` and mask ``(n_envs, M)``
-        (all masked when not given)."""
+        (all masked when not given), and which rows were in play ``(n_envs,)`` (all when not given)."""
+        if active is not None and not active.all():
+            self.active[self.pos] = active
+            self.all_active = False
         if pred_targets is None or pred_mask is None:
             self.pred_targets[self.pos] = 0.0
             self.pred_mask[self.pos] = 0.0
@@ -103,7 +113,8 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
             # Step-major flattening keeps each team's N rows contiguous and is a view, not a copy.
             for key, obs in self.observations.items():
                 self.observations[key] = obs.reshape(n_rows, *obs.shape[2:])
-            for name in ["actions", "values", "log_probs", "advantages", "returns", "pred_targets", "pred_mask"]:
+            for name in ["actions", "values", "log_probs", "advantages", "returns", "pred_targets", "pred_mask",
+                         "active"]:
                 array = self.__dict__[name]
                 self.__dict__[name] = array.reshape(n_rows, *array.shape[2:])
             self.generator_ready = True
@@ -133,6 +144,7 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
             returns=take(self.returns).flatten(),
             pred_targets=take(self.pred_targets),
             pred_mask=take(self.pred_mask),
+            active=None if self.all_active else take(self.active).flatten(),
         )
 
     def _get_samples(  # type: ignore[override]
@@ -145,4 +157,5 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
             *samples,
             pred_targets=self.to_torch(self.pred_targets[batch_inds]),
             pred_mask=self.to_torch(self.pred_mask[batch_inds]),
+            active=None if self.all_active else self.to_torch(self.active[batch_inds]).flatten(),
         )

@@ -33,6 +33,38 @@ SelfRGRPPO = TypeVar("SelfRGRPPO", bound="RGRPPO")
 DEFAULT_MINIBATCHES = 32
 
 
+def in_play(infos: list[dict]) -> np.ndarray | None:
+    """Which rows are in play for their next action (``info["in_play"]``, True where absent), or ``None`` when no
+    info says (every row of the team of a task is always in play)."""
+    if not infos or "in_play" not in infos[0]:
+        return None
+    return np.fromiter((info.get("in_play", True) for info in infos), dtype=bool, count=len(infos))
+
+
+def row_mean(values: th.Tensor, active: th.Tensor | None) -> th.Tensor:
+    """The mean of per-row ``values`` over the rows in play (``active`` 1), the plain mean when ``active`` is
+    ``None``."""
+    if active is None:
+        return values.mean()
+    return (values * active).sum() / active.sum().clamp(min=1.0)
+
+
+def row_mse(target: th.Tensor, prediction: th.Tensor, active: th.Tensor | None) -> th.Tensor:
+    """The mean squared error over the rows in play (``F.mse_loss`` when ``active`` is ``None``)."""
+    if active is None:
+        return F.mse_loss(target, prediction)
+    return row_mean((target - prediction) ** 2, active)
+
+
+def normalized(advantages: th.Tensor, active: th.Tensor | None) -> th.Tensor:
+    """Advantages normalised by their mean and standard deviation over the rows in play."""
+    if active is None:
+        return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    mean = row_mean(advantages, active)
+    std = row_mean((advantages - mean) ** 2, active).sqrt()
+    return (advantages - mean) / (std + 1e-8) * active
+
+
 def env_name(env: VecEnv) -> str | None:
     """The ``metadata["name"]`` of ``env`` or of the first VecEnv it wraps that has one (``None`` if none does)."""
     while env is not None:
@@ -64,6 +96,10 @@ def seed_vec_env(env: VecEnv, seed: int) -> None:
 
 class RGRPPO(PPO):
     """PPO with team-grouped minibatches, the auxiliary opponent-prediction loss and the intrinsic reward.
+
+    A row whose info says ``in_play=False`` (an opponent removed while its game goes on, when the opponents learn:
+    :class:`envs.NativeVecEnv`) is left out of the losses for its next step, and its return is cut where it left
+    play, as at the end of an episode.
 
     The env must be a VecEnv whose rows are team-contiguous agents with :mod:`sb3_rgr.layout`
     observations (SuperSuit's PettingZoo conversion, or ``envs.make_vec_env``). The class defaults are the
@@ -204,6 +240,15 @@ class RGRPPO(PPO):
         if self.env is not None:
             seed_vec_env(self.env, seed)
 
+    def _setup_learn(self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run",
+                     progress_bar=False):
+        fresh = reset_num_timesteps or self._last_obs is None
+        out = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if fresh or not hasattr(self, "_last_in_play"):
+            # A reset env: every row starts in play.
+            self._last_in_play: np.ndarray | None = None
+        return out
+
     def _bootstrap_timeouts(self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]) -> None:
         """Add ``gamma * V(terminal obs)`` to the rows cut by the time limit, evaluating whole teams."""
         rows = np.array(
@@ -289,14 +334,17 @@ class RGRPPO(PPO):
                 log_probs,
                 pred_targets=targets,
                 pred_mask=mask,
+                active=self._last_in_play,
             )
             self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
+            self._last_in_play = in_play(infos)
+            # A row that left play ends its return there, as an episode's end would.
+            self._last_episode_starts = dones if self._last_in_play is None else dones | ~self._last_in_play
 
         with th.no_grad():
             values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
 
-        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=self._last_episode_starts)
         if intrinsic_rewards:
             self.logger.record("rollout/intrinsic_reward", float(np.mean(intrinsic_rewards)))
 
@@ -343,7 +391,7 @@ class RGRPPO(PPO):
                 advantages = rollout_data.advantages
                 # Normalization does not make sense if mini batchsize == 1, see GH issue #325
                 if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    advantages = normalized(advantages, rollout_data.active)
 
                 # ratio between old and new policy, should be one at the first iteration
                 ratio = th.exp(log_prob - rollout_data.old_log_prob)
@@ -351,7 +399,7 @@ class RGRPPO(PPO):
                 # clipped surrogate loss
                 policy_loss_1 = advantages * ratio
                 policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
-                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+                policy_loss = -row_mean(th.min(policy_loss_1, policy_loss_2), rollout_data.active)
 
                 # Logging
                 pg_losses.append(policy_loss.item())
@@ -368,7 +416,7 @@ class RGRPPO(PPO):
                         values - rollout_data.old_values, -clip_range_vf, clip_range_vf
                     )
                 # Value loss using the TD(gae_lambda) target
-                value_loss = F.mse_loss(rollout_data.returns, values_pred)
+                value_loss = row_mse(rollout_data.returns, values_pred, rollout_data.active)
                 value_losses.append(value_loss.item())
 
                 # Entropy loss favor exploration
@@ -376,7 +424,7 @@ class RGRPPO(PPO):
                     # Approximate entropy when no analytical form
                     entropy_loss = -th.mean(-log_prob)
                 else:
-                    entropy_loss = -th.mean(entropy)
+                    entropy_loss = -row_mean(entropy, rollout_data.active)
 
                 entropy_losses.append(entropy_loss.item())
 
