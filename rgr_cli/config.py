@@ -24,6 +24,7 @@ Task = Literal["predator-prey", "defender-attacker"]
 Method = Literal["cpf-rgr", "transfer", "mlp"]
 Reward = Literal["team", "individual"]
 Critic = Literal["shared", "mlp", "graph", "transfer"]
+Side = Literal["predators", "prey", "defenders", "attackers"]
 PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker", "cpu-predator-prey",
                      "cpu-defender-attacker"]
 
@@ -33,6 +34,7 @@ TASK_REWARDS = recipes.TASK_REWARDS
 METHOD_NAMES: tuple[str, ...] = recipes.METHODS
 METHOD_LABELS = {
     "cpf-rgr": "CPF-RGR", "transfer": "TRANSFER", "mlp": "MLP", "greedy": "Greedy (scripted)", "random": "Random",
+    "scripted": "Scripted rule",
 }
 DEFAULT_SIZES = recipes.DEFAULT_SIZES
 PAPER_CURRICULA = {
@@ -108,7 +110,7 @@ class RunOptions:
     backend: Literal["native", "supersuit"] = "native"
     """native: one batched step for all games; supersuit: PettingZoo -> SuperSuit (slower)."""
     run_dir: str | None = None
-    """The run folder (None: runs/{task}__{method}__{seed}__{time})."""
+    """Run folder (None: a new one, runs/{run name})."""
     resume: bool = False
     """Continue the run in --run-dir (or the newest under runs/) from its newest good checkpoint."""
     init_from: str | None = None
@@ -132,9 +134,13 @@ class TaskOptions:
     agents: int | None = None
     """Team size of a single-stage run (None: 5 predators / 2 defenders)."""
     opponents: int | None = None
-    """Opponents of a single-stage run (None: 2 prey / 3 attackers)."""
+    """Opponents, single stage (None: 2 prey / 3 attackers)."""
     method: Method = "cpf-rgr"
     """cpf-rgr: the full model; transfer: without the opponent graph; mlp: the MLP baseline."""
+    learn: Side | None = None
+    """The side that trains (None: the predators / defenders; prey, attackers: the opponents' side)."""
+    opponent_policy: str | None = None
+    """A model .zip or run folder of the other side, frozen in the env (None: that side's scripted rule)."""
     reward: Reward | None = None
     """Training reward: individual (per-agent credit) or team (None: individual on predator-prey, else team)."""
     max_cycles: int = _TUNED.max_cycles
@@ -214,7 +220,7 @@ class CurriculumOptions:
     curriculum: str = ""
     """Stages such as 5v2,7v3; a stage 5v2+10v4 plays one scenario per --workers process."""
     updates_per_stage: int | None = None
-    """PPO updates per stage, used when --total-timesteps is None."""
+    """PPO updates per stage when --total-timesteps is None."""
     stage_steps: str = ""
     """Env steps of each stage, comma-separated (wins over the other budgets)."""
     stage_learning_rates: str = ""
@@ -312,7 +318,7 @@ STRUCTURAL_FIELDS = (
     "task", "method", "agents", "opponents", "curriculum", "preset", "n_envs", "n_steps", "seed", "backend",
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "reward", "critic", "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps",
-    "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates",
+    "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates", "learn", "opponent_policy",
 )
 
 REMOVED_OPTIONS: dict[str, object] = {"clock": False, "shaping_gamma": None, "critic_view": "policy"}
@@ -343,19 +349,20 @@ def args_from_record(recorded: dict) -> TrainArgs:
     return TrainArgs(**{k: v for k, v in saved.items() if k in known})
 
 
-def train_defaults(task: str = "predator-prey") -> TrainArgs:
-    """train.py's defaults on ``task``: the class defaults with the task's own tuned settings
-    (:data:`sb3_rgr.recipes.TASK_SETTINGS`)."""
-    tuned = recipes.tuned(task)
-    return TrainArgs(task=task, total_timesteps=recipes.TASK_ENV_STEPS[task],
+def train_defaults(task: str = "predator-prey", learn: str | None = None) -> TrainArgs:
+    """train.py's defaults on ``task`` for the side ``learn`` (``None``: the team): the class defaults with the
+    side's own tuned settings (:func:`sb3_rgr.recipes.tuned`)."""
+    tuned = recipes.tuned(task, learn)
+    return TrainArgs(task=task, learn=learn, total_timesteps=recipes.TASK_ENV_STEPS[task],
                      **{name: getattr(tuned, name) for name in recipes.TASK_SPECIFIC})
 
 
-def preset_defaults(name: str, base: TrainArgs | None = None, task: str | None = None) -> TrainArgs:
+def preset_defaults(name: str, base: TrainArgs | None = None, task: str | None = None,
+                    learn: str | None = None) -> TrainArgs:
     """The argument defaults of a preset (``"none"``: the embedded default run) on ``task`` (``None``: the
-    preset's task, else the default one); a preset's own settings win over the task's."""
+    preset's task, else the default one) for the side ``learn``; a preset's own settings win over the task's."""
     if base is None:
-        base = train_defaults(task or PRESETS.get(name, {}).get("task", "predator-prey"))
+        base = train_defaults(task or PRESETS.get(name, {}).get("task", "predator-prey"), learn)
     if name == "none":
         return dataclasses.replace(base, preset="none")
     if name not in PRESETS:
@@ -393,8 +400,27 @@ def worker_count(args: TrainArgs) -> int:
 
 
 def reward_of(args: TrainArgs) -> str:
-    """The training reward mode of a run (``--reward``, else the task's default)."""
+    """The training reward mode of a run (``--reward``, else the task's default; the opponents' side is paid the
+    opposite of the team reward, which the env computes in its team mode)."""
+    if not team_learns(args):
+        return "team"
     return args.reward or TASK_REWARDS[args.task]
+
+
+def learner_side(args: TrainArgs) -> str:
+    """The side that a run trains (``--learn``, else the task's team)."""
+    return args.learn or recipes.SIDES[args.task][0]
+
+
+def team_learns(args: TrainArgs) -> bool:
+    """Whether a run trains the task's team (predators, defenders) rather than its opponents."""
+    return learner_side(args) == recipes.SIDES[args.task][0]
+
+
+def learner_scenario(args: TrainArgs, scenario: Scenario) -> Scenario:
+    """The learner's own team size and opponents in ``scenario`` (written, as always, team v opponents): the
+    scenario itself when the team learns, ``MvN`` when the opponents do."""
+    return scenario if team_learns(args) else Scenario(scenario.n_opponents, scenario.n_agents)
 
 
 def parse_stage_learning_rates(text: str) -> list[float]:
@@ -468,6 +494,12 @@ def validate_train(args: TrainArgs) -> None:
     for name in ("agents", "opponents"):
         value = getattr(args, name)
         _require(value is None or value >= 1, f"--{name} must be >= 1, got {value}")
+    sides = recipes.SIDES[args.task]
+    _require(args.learn is None or args.learn in sides,
+             f"--learn {args.learn}: {args.task} has the sides {' and '.join(sides)}")
+    _require(team_learns(args) or args.reward in (None, "team"),
+             f"--reward {args.reward}: the {args.learn} are paid the opposite of the team reward; drop --reward")
+    _require(team_learns(args) or args.backend == "native", f"--learn {args.learn} needs --backend native")
     stages = stages_of(args)
     for name in ("n_envs", "n_steps", "n_minibatches", "n_epochs", "hidden_dim", "n_heads", "max_cycles",
                  "checkpoint_every", "keep_checkpoints", "eval_envs"):

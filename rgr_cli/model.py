@@ -7,7 +7,15 @@ from pathlib import Path
 
 from sb3_rgr import recipes
 
-from .config import Scenario, TrainArgs, init_model_path, parse_scenarios, stage_mixes, stages_of
+from .config import (
+    Scenario,
+    TrainArgs,
+    init_model_path,
+    learner_scenario,
+    parse_scenarios,
+    stage_mixes,
+    stages_of,
+)
 from .errors import CLIError
 
 EPISODE_WINDOW = recipes.EPISODE_WINDOW
@@ -15,11 +23,15 @@ EPISODE_WINDOW = recipes.EPISODE_WINDOW
 
 
 def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: int, backend: str = "native",
-             render_mode: str | None = None, reward: str = "team", gamma: float = 0.99):
-    """The team VecEnv of ``n_envs`` games (``n_envs * N`` rows), wrapped in VecMonitor.
+             render_mode: str | None = None, reward: str = "team", gamma: float = 0.99, learner: str | None = None,
+             opponent_policy=None):
+    """The VecEnv of ``n_envs`` games of ``scenario`` (team v opponents), one row per agent of the side
+    ``learner`` (``None``: the team), wrapped in VecMonitor.
 
     :param reward: the task's reward mode (``team`` / ``individual``)
     :param gamma: the discount of the individual mode's potential-based shaping (the learner's)
+    :param learner: the side of the rows (``envs.make_vec_env``)
+    :param opponent_policy: plays the other side (``None``: its scripted rule)
     """
     import envs
 
@@ -27,9 +39,37 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
         return envs.make_vec_env(
             task, n_envs, n_agents=scenario.n_agents, n_opponents=scenario.n_opponents, seed=seed,
             backend=backend, render_mode=render_mode, max_cycles=max_cycles, reward=reward, shaping_gamma=gamma,
+            learner=learner, opponent_policy=opponent_policy,
         )
     except ValueError as exc:
         raise CLIError(f"cannot build {task} {scenario}: {exc}") from None
+
+
+_FROZEN: dict[tuple[str, str], object] = {}
+
+
+def frozen_policy(path: str | Path, device: str = "cpu"):
+    """The :class:`~sb3_rgr.frozen.FrozenPolicy` of a model file, loaded once per process."""
+    from sb3_rgr.frozen import FrozenPolicy
+
+    key = (str(path), device)
+    if key not in _FROZEN:
+        try:
+            _FROZEN[key] = FrozenPolicy(path, device=device)
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise CLIError(f"cannot load {path}: {exc}") from None
+    return _FROZEN[key]
+
+
+def side_kwargs(args: TrainArgs) -> dict:
+    """:func:`make_env`'s side options of a run: the side that learns and, with ``--opponent-policy``, the frozen
+    policy of the other side (its ``--init-from``-style path resolved to a model file)."""
+    opponent = None
+    if args.opponent_policy is not None:
+        from .runs import resolve_policy
+
+        opponent = frozen_policy(resolve_policy(args.opponent_policy, task=args.task).model_path)
+    return dict(learner=args.learn, opponent_policy=opponent)
 
 
 POLICIES = recipes.POLICIES
@@ -54,7 +94,7 @@ def policy_kwargs(args: TrainArgs, stage: int = 0) -> dict:
     (:func:`sb3_rgr.recipes.policy_kwargs`), or from the ``--init-from`` model, which was built for its own first
     stage; an MLP value extractor's then grow to the widest scenario of the stages up to ``stage`` (``load_into``
     widens the last stage's weights)."""
-    first = stages_of(args)[0]
+    first = learner_scenario(args, stages_of(args)[0])
     settings = settings_of(args)
     kwargs = recipes.policy_kwargs(args.method, first.n_agents, first.n_opponents, settings)
     init = init_model_path(args)
@@ -65,7 +105,7 @@ def policy_kwargs(args: TrainArgs, stage: int = 0) -> dict:
         kwargs.update({k: saved[k] for k in SLOT_KWARGS if k in kwargs and k in saved})
     per_rank = parse_scenarios(args.rank_scenarios)
     for mix in stage_mixes(args)[: stage + 1]:
-        for scenario in (*mix, *per_rank):
+        for scenario in (learner_scenario(args, s) for s in (*mix, *per_rank)):
             wider = recipes.policy_kwargs(args.method, scenario.n_agents, scenario.n_opponents, settings)
             kwargs.update({k: max(kwargs[k], wider[k]) for k in GROWING_SLOTS if k in kwargs})
     return kwargs
@@ -94,7 +134,7 @@ def build_model(args: TrainArgs, env, scenario: Scenario, seed: int, device: str
     # rate is set per update by the trainer (config.learning_rate_at), the slot counts from policy_kwargs.
     return RGRPPO(
         POLICIES[args.method], env, learning_rate=args.learning_rate,
-        **recipes.ppo_kwargs(settings_of(args), scenario.n_agents),
+        **recipes.ppo_kwargs(settings_of(args), learner_scenario(args, scenario).n_agents),
         policy_kwargs=policy_kwargs(args, stage), seed=seed, device=device, verbose=0,
     )
 

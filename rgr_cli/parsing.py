@@ -16,6 +16,8 @@ from pathlib import Path
 
 import tyro
 
+from sb3_rgr import recipes
+
 from . import runs
 from .config import (
     STRUCTURAL_FIELDS,
@@ -25,6 +27,7 @@ from .config import (
     TrainArgs,
     TrainCommand,
     default_workers,
+    learner_side,
     preset_defaults,
     validate_eval,
     validate_train,
@@ -44,6 +47,7 @@ def _prescan(argv: Sequence[str]) -> argparse.Namespace:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default="none")
     pre.add_argument("--task", default=None)
+    pre.add_argument("--learn", default=None)
     pre.add_argument("--run-dir", "--run_dir", dest="run_dir", default=None)
     pre.add_argument("--resume", action="store_true")
     pre.add_argument("--no-resume", dest="resume", action="store_false")
@@ -62,7 +66,9 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
     else:
         # An unknown --task is left to tyro, whose message names the choices.
         task = pre.task if pre.task in TASK_NAMES else None
-        defaults = preset_defaults(pre.preset, task=task)
+        sides = recipes.SIDES[task or "predator-prey"]
+        learn = pre.learn if pre.learn in sides and pre.learn != sides[0] else None
+        defaults = preset_defaults(pre.preset, task=task, learn=learn)
     args = parse_cli(lambda a: tyro.cli(TrainCommand, args=a, default=TrainCommand.of(defaults), prog="train.py",
                                         config=(tyro.conf.OmitArgPrefixes,)).flat(), argv)
     if saved is not None:
@@ -76,10 +82,25 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
     if args.workers is None:
         args = dataclasses.replace(args, workers=default_workers(args))
     validate_train(args)
+    if args.opponent_policy is not None:
+        _check_opponent_policy(args)
     if saved is None:
         name = runs.run_name(args)
         run_dir = Path(args.run_dir) if args.run_dir else runs.RUNS_ROOT / name
     return TrainInvocation(args, run_dir, name, saved is not None)
+
+
+def _check_opponent_policy(args: TrainArgs) -> None:
+    """``--opponent-policy`` must play the other side of the run's task."""
+    ref = runs.resolve_policy(args.opponent_policy)
+    learner = learner_side(args)
+    other = next(side for side in recipes.SIDES[args.task] if side != learner)
+    plays = ref.side or recipes.SIDES[ref.task][0]
+    if ref.task != args.task:
+        raise CLIError(f"--opponent-policy {args.opponent_policy} plays {ref.task}, not {args.task}")
+    if plays != other:
+        raise CLIError(f"--opponent-policy {args.opponent_policy} plays the {plays}; the {learner} learn against "
+                       f"a policy of the {other}")
 
 
 def parse_eval(argv: Sequence[str]) -> EvalArgs:

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sb3_rgr import recipes
+
 from .config import METHOD_LABELS, Scenario, TrainArgs, args_from_record, stages_of
 from .errors import CLIError
 
@@ -34,8 +36,10 @@ RUNS_ROOT = Path("runs")
 
 
 def run_name(args: TrainArgs) -> str:
-    """CleanRL-style ``{task}__{method}__{seed}__{unix time}``."""
-    return f"{args.task}__{args.method}__{args.seed}__{int(time.time())}"
+    """CleanRL-style ``{task}__{method}__{seed}__{unix time}``; a run of the opponents' side names it after the
+    task (``predator-prey-prey__...``)."""
+    task = args.task if args.learn in (None, recipes.SIDES[args.task][0]) else f"{args.task}-{args.learn}"
+    return f"{task}__{args.method}__{args.seed}__{int(time.time())}"
 
 
 def save_config(run_dir: Path, args: TrainArgs, name: str) -> None:
@@ -85,6 +89,13 @@ class PolicyRef:
     trained_on: Scenario
     max_cycles: int
     run_dir: Path | None
+    side: str | None = None
+    """The side it plays (``None``: the task's team)."""
+
+    @property
+    def plays_team(self) -> bool:
+        """Whether it plays the task's team (predators, defenders) rather than its opponents."""
+        return self.side in (None, recipes.SIDES[self.task][0])
 
 
 def saved_method(policy_class: object, policy_kwargs: dict) -> str | None:
@@ -211,7 +222,7 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
             raise CLIError(f"{path} was trained on {args.task}, not {task}")
         model, trained_on = _run_model(path, args)
         found = _method_of(model, method)
-        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path)
+        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path, args.learn)
     if not path.is_file():
         raise CLIError(f"no such run folder or model file: {target}")
     try:
@@ -223,20 +234,22 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         state = read_trainer_state(path)
     except CheckpointError:
         state = None
+    side = None
     if state is not None:
         run_task, trained_on = state["task"], Scenario.parse(state["scenario"])
         try:
-            max_cycles = args_from_record(state.get("args", {})).max_cycles
+            recorded = args_from_record(state.get("args", {}))
         except CLIError as exc:
             raise CLIError(f"{path}: {exc}") from None
+        max_cycles, side = recorded.max_cycles, recorded.learn
         if task not in ("auto", run_task):
             raise CLIError(f"{path} was trained on {run_task}, not {task}")
     else:
-        from envs.tasks import task_of_env_name
+        from envs.tasks import side_of_env_name
 
         info = read_model_info(path)
         # RGRPPO.save records the env's versioned name; files saved before it did need --task.
-        saved_task = task_of_env_name(info.get("env_name"))
+        saved_task, side = side_of_env_name(info.get("env_name")) or (None, None)
         if task == "auto" and saved_task is None:
             raise CLIError(f"{path} names no task (not written by train.py, nor by RGRPPO.save from one of this "
                            "package's envs); pass --task (and --agents/--opponents)")
@@ -246,4 +259,6 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         from sb3_rgr import layout
 
         trained_on = Scenario(*layout.check_space(info.get("observation_space")))
-    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None)
+        if side not in (None, recipes.SIDES[run_task][0]):  # the space is the opponents' own: M agents, N opponents
+            trained_on = Scenario(trained_on.n_opponents, trained_on.n_agents)
+    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None, side)

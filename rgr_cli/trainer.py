@@ -27,6 +27,7 @@ from .config import (
     Scenario,
     TrainArgs,
     init_model_path,
+    learner_scenario,
     learning_rate_at,
     parse_stage_steps,
     rank_scenario,
@@ -39,7 +40,7 @@ from .config import (
 from .errors import CLIError
 from .guards import check_losses, check_model, check_step
 from .media import record_episode_gif
-from .model import build_model, make_env, resize_rollout, resolve_device
+from .model import build_model, make_env, resize_rollout, resolve_device, side_kwargs
 from .progress import Progress
 from .rollout import model_policy
 from .runlog import RunLogger
@@ -234,7 +235,7 @@ class Trainer:
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
         mine = rank_scenario(args, s, self.rank)
         env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=args.gamma)
+                       gamma=args.gamma, **side_kwargs(args))
         if resuming:
             from sb3_rgr import RGRPPO
 
@@ -267,7 +268,7 @@ class Trainer:
             model.gradient_reducer = gradient_averager(model.policy)
         self.model = model
         model.set_logger(logger)
-        start, n_agents, world = self.state.stage_start, mine.n_agents, self.world
+        start, n_agents, world = self.state.stage_start, learner_scenario(args, mine).n_agents, self.world
         # SB3 counts this rank's agent rows; the logs count environment steps (all ranks') from the start of the run.
         base_steps, base_rows = self.state.steps, model.num_timesteps
         logger.to_env_steps = lambda rows: base_steps + (rows - base_rows) // n_agents * world
@@ -364,7 +365,8 @@ class Trainer:
         path = self.run_dir / runs.MEDIA / f"update{self.state.updates:07d}_{scenario}.gif"
         note = f"update {self.state.updates} · {self.state.steps:,} env steps"
         record_episode_gif(
-            lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles),
+            lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles,
+                             **side_kwargs(args)),
             [(METHOD_LABELS[args.method], model_policy(model))], path, note=note,
         )
         self.tracker.log_gif(path, self.state.steps, caption=f"{METHOD_LABELS[args.method]} {scenario}, {note}")

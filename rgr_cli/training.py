@@ -81,18 +81,21 @@ def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
     if not args.eval_episodes:
         return []
     from . import runs
-    from .evaluation import REFERENCES, evaluate
-    from .model import resolve_device
+    from .config import team_learns
+    from .evaluation import OPPONENT_REFERENCES, REFERENCES, evaluate
+    from .model import resolve_device, side_kwargs
     from .tables import results_table, write_results
 
     policy = runs.resolve_policy(str(run_dir))
     print(f"evaluating {policy.model_path} on {policy.trained_on}: {args.eval_episodes} episodes each ...",
           flush=True)
+    references = REFERENCES if team_learns(args) else OPPONENT_REFERENCES
     summaries = evaluate(
-        args.task, [policy.trained_on], [policy], REFERENCES, args.eval_episodes, args.eval_envs,
-        seed=TEST_SEED, max_cycles=args.max_cycles, device=resolve_device(args.device),
+        args.task, [policy.trained_on], [policy], references, args.eval_episodes, args.eval_envs,
+        seed=TEST_SEED, max_cycles=args.max_cycles, device=resolve_device(args.device), **side_kwargs(args),
     )
-    table = results_table(summaries, title=f"{args.task}, {args.eval_episodes} test episodes (95% CI)")
+    side = "" if team_learns(args) else f", {args.learn} learning (SR: games the {args.learn} win)"
+    table = results_table(summaries, title=f"{args.task}{side}, {args.eval_episodes} test episodes (95% CI)")
     paths = write_results(summaries, run_dir / runs.EVAL, table)
     print(table)
     print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
