@@ -6,11 +6,14 @@ from collections.abc import Callable, Sequence
 
 from .config import METHOD_LABELS, Scenario
 from .model import load_for_eval, make_env
-from .rollout import greedy_policy, model_policy, random_policy, run_episodes
+from .rollout import greedy_policy, model_policy, random_policy, run_episodes, scripted_rule
 from .runs import PolicyRef
 from .stats import Summary, summarize
 
 REFERENCES = ("greedy", "random")
+"""The reference teams beside a policy of the task's team."""
+OPPONENT_REFERENCES = ("scripted", "random")
+"""The references beside a policy of the opponents' side: their scripted rule and random moves."""
 
 
 def generalization_scenarios(trained: Scenario) -> list[Scenario]:
@@ -34,27 +37,36 @@ def evaluate(
     deterministic: bool = True,
     device: str = "cpu",
     on_result: Callable[[Summary], None] | None = None,
+    learner: str | None = None,
+    opponent_policy=None,
 ) -> list[Summary]:
     """Play ``episodes`` test episodes of every policy and reference team on every scenario.
 
-    All policies see the same seeded episodes of a scenario (same initial states for the same seed).
+    All policies see the same seeded episodes of a scenario (same initial states for the same seed). With
+    ``learner`` the opponents' side, the policies and references play that side (its SR is its own wins) against
+    ``opponent_policy`` (``None``: the team's greedy pursuit).
     """
+    from sb3_rgr import layout
+
     summaries = []
     n_envs = max(1, min(n_envs, episodes))
     for scenario in scenarios:
         entries = [(p.label, p.method, p) for p in policies] + [(METHOD_LABELS[r], r, None) for r in references]
         for label, method, ref in entries:
-            env = make_env(task, scenario, n_envs, seed, max_cycles)
+            env = make_env(task, scenario, n_envs, seed, max_cycles, learner=learner, opponent_policy=opponent_policy)
             if ref is not None:
                 act = model_policy(load_for_eval(ref.model_path, env, device), deterministic)
             elif method == "greedy":
                 act = greedy_policy(task)
+            elif method == "scripted":
+                act = scripted_rule()
             else:
                 act = random_policy(env.num_envs, seed)
-            result = run_episodes(env, act, episodes, scenario.n_agents)
+            result = run_episodes(env, act, episodes, layout.team_size(env.observation_space))
             env.close()
             summary = summarize(label, method, task, str(scenario), result.returns, result.lengths,
-                                result.successes, trained_on=str(ref.trained_on) if ref else "")
+                                result.successes, trained_on=str(ref.trained_on) if ref else "",
+                                **result.outcome_kwargs())
             summaries.append(summary)
             if on_result is not None:
                 on_result(summary)

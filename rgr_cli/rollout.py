@@ -12,17 +12,30 @@ import numpy as np
 if TYPE_CHECKING:
     from envs.render import EpisodeRenderer, Status
 
-Act = Callable[[dict], np.ndarray]
-"""A team policy: the VecEnv observation dict (all rows) to one discrete action per row."""
+Act = Callable[[dict], np.ndarray | None]
+"""A team policy: the VecEnv observation dict (all rows) to one discrete action per row (``None``: the rows, the
+opponents' side, follow their scripted rule)."""
 
 
 @dataclass
 class Episodes:
-    """Per-episode team return, length and success of a batch of test episodes."""
+    """Per-episode return, length and success (the learner's side's win) of a batch of test episodes, with how
+    each game went for the task's opponents: how many were removed (``caught``) out of how many
+    (``opponents``), the sum of the steps at which they were removed (``capture_steps``, 1-based), and whether
+    the episode ran to its time limit (``timeouts``)."""
 
     returns: np.ndarray
     lengths: np.ndarray
     successes: np.ndarray
+    caught: np.ndarray | None = None
+    opponents: np.ndarray | None = None
+    capture_steps: np.ndarray | None = None
+    timeouts: np.ndarray | None = None
+
+    def outcome_kwargs(self) -> dict[str, np.ndarray | None]:
+        """The arguments of :func:`~rgr_cli.stats.summarize` beyond returns, lengths and successes."""
+        return dict(caught=self.caught, opponents=self.opponents, capture_steps=self.capture_steps,
+                    timeouts=self.timeouts)
 
 
 def episode_targets(n_episodes: int, n_games: int) -> np.ndarray:
@@ -40,13 +53,15 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
     :param venv: a VecMonitor-wrapped VecEnv with team-contiguous rows (``n_agents`` per game)
     :param act: the team policy
     :param n_episodes: episodes to count (games beyond their share keep stepping but are not counted)
-    :param n_agents: team size ``N``
+    :param n_agents: rows per game (the learner's team size)
     :param max_steps: safety limit on vector steps (default: generous for the episode limit)
     """
     n_games = venv.num_envs // n_agents
     targets = episode_targets(n_episodes, n_games)
     counts = np.zeros(n_games, dtype=np.int64)
-    returns, lengths, successes = [], [], []
+    # Per game in progress: opponents removed so far, and the sum of the steps at which they were.
+    caught_now, steps_now, t_now = (np.zeros(n_games, dtype=np.int64) for _ in range(3))
+    returns, lengths, successes, caught, opponents, capture_steps, timeouts = [], [], [], [], [], [], []
     obs = venv.reset()
     if max_steps is None:
         max_steps = 10_000 * max(1, int(targets.max(initial=0)))
@@ -56,17 +71,28 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
             raise RuntimeError(f"{n_episodes} episodes did not finish within {max_steps} steps")
         obs, _, dones, infos = venv.step(act(obs))
         steps += 1
+        firsts = infos[::n_agents]
+        captures = np.fromiter((info.get("captures", 0) for info in firsts), dtype=np.int64, count=n_games)
+        t_now += 1
+        caught_now += captures
+        steps_now += captures * t_now
         for game in np.flatnonzero(dones[::n_agents]).tolist():
-            if counts[game] >= targets[game]:
-                continue
-            info = infos[game * n_agents]
-            if "episode" not in info:
-                raise RuntimeError("the test VecEnv must be wrapped in VecMonitor (no 'episode' in infos)")
-            returns.append(float(info["episode"]["r"]))
-            lengths.append(int(info["episode"]["l"]))
-            successes.append(bool(info.get("is_success", False)))
-            counts[game] += 1
-    return Episodes(np.asarray(returns), np.asarray(lengths), np.asarray(successes, dtype=bool))
+            info = firsts[game]
+            if counts[game] < targets[game]:
+                if "episode" not in info:
+                    raise RuntimeError("the test VecEnv must be wrapped in VecMonitor (no 'episode' in infos)")
+                returns.append(float(info["episode"]["r"]))
+                lengths.append(int(info["episode"]["l"]))
+                successes.append(bool(info.get("is_success", False)))
+                caught.append(int(caught_now[game]))
+                opponents.append(int(caught_now[game]) + int(info.get("opponents_alive", 0)))
+                capture_steps.append(int(steps_now[game]))
+                timeouts.append(bool(info.get("TimeLimit.truncated", False)))
+                counts[game] += 1
+            caught_now[game] = steps_now[game] = t_now[game] = 0
+    return Episodes(np.asarray(returns), np.asarray(lengths), np.asarray(successes, dtype=bool),
+                    np.asarray(caught, dtype=np.int64), np.asarray(opponents, dtype=np.int64),
+                    np.asarray(capture_steps, dtype=np.int64), np.asarray(timeouts, dtype=bool))
 
 
 def render_episode(venv, act: Act, renderer: EpisodeRenderer | None = None,
@@ -85,7 +111,8 @@ def render_episode(venv, act: Act, renderer: EpisodeRenderer | None = None,
     from envs.actions import validate_actions
     from envs.render import EpisodeRenderer
 
-    task = getattr(venv.unwrapped, "task", None)
+    native = venv.unwrapped
+    task = getattr(native, "task", None)
     if task is None:
         raise RuntimeError("rendering needs a native-backend VecEnv (its batched task is venv.unwrapped.task)")
     renderer = EpisodeRenderer() if renderer is None else renderer
@@ -93,9 +120,11 @@ def render_episode(venv, act: Act, renderer: EpisodeRenderer | None = None,
     obs = venv.reset()
     frames = [renderer.frame(task)]
     for _ in range(max_steps):
-        actions = validate_actions(act(obs), task.n_envs * task.n_agents).reshape(task.n_envs, task.n_agents)
-        out = task.step(actions)
-        obs = task.observe()
+        moves = act(obs)
+        if moves is not None:
+            moves = validate_actions(moves, native.num_envs).reshape(native.n_envs, native.n_agents)
+        out, _, _ = native.step_games(moves)
+        obs = native.observe()
         status = _status(out)
         frames.append(renderer.frame(task, status=status))
         if status is not None:
@@ -118,6 +147,11 @@ def random_policy(n_rows: int, seed: int) -> Act:
 
     rng = np.random.default_rng(seed)
     return lambda obs: scripted.random_actions(n_rows, rng)
+
+
+def scripted_rule() -> Act:
+    """The opponents' side playing their scripted rule (prey repulsion, attackers' velocity obstacles)."""
+    return lambda obs: None
 
 
 def greedy_policy(task: str) -> Act:

@@ -78,6 +78,15 @@ class Summary:
     el: float
     el_ci: float
     trained_on: str = ""
+    catch_rate: float = math.nan
+    """Percentage of the task's opponents removed (prey caught, attackers eliminated), the mean over episodes."""
+    catch_ci: float = math.nan
+    time_to_capture: float = math.nan
+    """Mean step at which a removed opponent was removed (1-based), over every removal."""
+    timeouts: float = math.nan
+    """Percentage of episodes that reached the time limit without the learner's side winning."""
+    losses: float = math.nan
+    """Percentage of episodes that the other side ended by winning (a breach, or every prey caught)."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -92,8 +101,13 @@ def summarize(
     lengths,
     successes,
     trained_on: str = "",
+    caught=None,
+    opponents=None,
+    capture_steps=None,
+    timeouts=None,
 ) -> Summary:
-    """Summarise per-episode team returns, lengths and success flags."""
+    """Summarise per-episode returns, lengths and success flags, and, when given (see
+    :class:`~rgr_cli.rollout.Episodes`), the opponents removed, the steps of their removals and the time-outs."""
     returns, lengths = np.asarray(returns, np.float64), np.asarray(lengths, np.float64)
     successes = np.asarray(successes, dtype=bool)
     if not returns.size == lengths.size == successes.size:
@@ -101,8 +115,20 @@ def summarize(
     mr, mr_ci = mean_ci(returns)
     el, el_ci = mean_ci(lengths)
     sr, low, high = wilson(int(successes.sum()), successes.size)
+    outcomes = {}
+    if caught is not None and opponents is not None and capture_steps is not None and timeouts is not None:
+        caught, opponents = np.asarray(caught, np.float64), np.asarray(opponents, np.float64)
+        timeouts = np.asarray(timeouts, dtype=bool)
+        rate, rate_ci = mean_ci(100 * caught / np.maximum(opponents, 1))
+        removed = caught.sum()
+        outcomes = dict(
+            catch_rate=rate, catch_ci=rate_ci,
+            time_to_capture=float(np.sum(capture_steps) / removed) if removed else math.nan,
+            timeouts=100 * float(np.mean(timeouts & ~successes)) if successes.size else math.nan,
+            losses=100 * float(np.mean(~timeouts & ~successes)) if successes.size else math.nan,
+        )
     return Summary(
         policy=policy, method=method, task=task, scenario=scenario, episodes=int(successes.size),
         mr=mr, mr_ci=mr_ci, sr=100 * sr, sr_low=100 * low, sr_high=100 * high, el=el, el_ci=el_ci,
-        trained_on=trained_on,
+        trained_on=trained_on, **outcomes,
     )
