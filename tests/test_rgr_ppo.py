@@ -104,6 +104,9 @@ def test_team_block_gather_matches_the_row_gather():
     fast, slow = buffer._get_team_samples(teams), buffer._get_samples(rows)
     for name in fast._fields:
         got, want = getattr(fast, name), getattr(slow, name)
+        if want is None:  # ``active`` while every row is in play
+            assert got is None, name
+            continue
         pairs = [(got[k], want[k]) for k in want] if isinstance(want, dict) else [(got, want)]
         for a, b in pairs:
             assert a.dtype == b.dtype and a.shape == b.shape and th.equal(a, b), name
@@ -123,8 +126,10 @@ def test_train_is_a_small_diff_of_ppo_train():
         line for line in difflib.unified_diff(ppo, ours, lineterm="", n=0)
         if line[:1] in "+-" and not line.startswith(("+++", "---"))
     ]
-    assert 0 < len(changed) <= 18, "\n".join(changed)
+    # 18 lines for the prediction loss and the gradient reducer, 8 for the rows out of play.
+    assert 0 < len(changed) <= 26, "\n".join(changed)
     assert any("prediction_loss" in line for line in changed)
+    assert any("row_mean(" in line and "rollout_data.active" in line for line in changed)
     assert any("self.gradient_reducer()" in line for line in changed)
 
 
