@@ -5,6 +5,7 @@
     python evaluate.py runs/CPF runs/TRANSFER --generalize       # Table III / Fig. 4 sweep, side by side
     python evaluate.py runs/RUN --render episode.gif --plot      # a GIF and the training curves
     python evaluate.py --task predator-prey --agents 5 --opponents 2   # reference teams only
+    python evaluate.py models/predator-prey_cpf-rgr_5v2.zip runs/PREY --cross-play   # every predator v every prey
 """
 
 from __future__ import annotations
@@ -29,11 +30,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from rgr_cli import runs
     from rgr_cli.config import DEFAULT_SIZES, METHOD_LABELS, Scenario, parse_scenarios
-    from rgr_cli.evaluation import REFERENCES, evaluate, generalization_scenarios
+    from rgr_cli.evaluation import OPPONENT_REFERENCES, REFERENCES, evaluate, generalization_scenarios
     from rgr_cli.media import record_episode_gif
     from rgr_cli.model import load_for_eval, make_env, resolve_device
     from rgr_cli.plots import plot_generalization, plot_training_curves
-    from rgr_cli.rollout import greedy_policy, model_policy
+    from rgr_cli.rollout import greedy_policy, model_policy, scripted_rule
     from rgr_cli.tables import generalization_table, results_table, write_results
 
     policies = [runs.resolve_policy(target, args.method, args.task) for target in args.runs]
@@ -45,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     for i, p in enumerate(policies):
         if labels.count(p.label) > 1:
             policies[i] = dataclasses.replace(p, label=f"{p.label} ({Path(args.runs[i]).name})")
+    learners = {None if p.plays_team else p.side for p in policies}
+    if len(learners) > 1 and not args.cross_play:
+        raise CLIError("the policies play different sides; compare them with --cross-play")
+    learner = next(iter(learners)) if learners and not args.cross_play else None
     trained = policies[0].trained_on if policies else Scenario(*DEFAULT_SIZES[task])
     base = Scenario(args.agents or trained.n_agents, args.opponents or trained.n_opponents)
     scenarios = parse_scenarios(args.scenarios) or (generalization_scenarios(base) if args.generalize else [base])
@@ -54,17 +59,37 @@ def main(argv: list[str] | None = None) -> int:
         (policies[0].run_dir / runs.EVAL) if policies and policies[0].run_dir else runs.RUNS_ROOT / runs.EVAL
     )
 
-    if args.episodes:
-        references = REFERENCES if args.references else ()
+    if args.cross_play and args.episodes:
+        from rgr_cli.crossplay import cross_play, cross_play_tables, players, write_cross_play
+
+        blocks, cells = [], []
+        named = [f"{p.method} {Path(target).name}" for p, target in zip(policies, args.runs, strict=True)]
+        for scenario in scenarios:
+            print(f"{task} {scenario}: cross-play, {args.episodes} episodes per pair", flush=True)
+            block = cross_play(
+                task, scenario, players(policies, named, True), players(policies, named, False), args.episodes,
+                args.n_envs, args.seed, max_cycles, deterministic=args.deterministic, device=device,
+                on_result=lambda c: print(f"  {c.team} v {c.opponent}: SR {c.summary.sr:.1f}%  caught "
+                                          f"{c.summary.catch_rate:.1f}%", flush=True),
+            )
+            blocks.append(cross_play_tables(block, f"{task} {scenario}, {args.episodes} test episodes per pair"))
+            cells += block
+        table = "\n\n".join(blocks)
+        paths = write_cross_play(cells, out_dir, table)
+        print(table)
+        print(f"written: {', '.join(str(p) for p in paths.values())}")
+    elif args.episodes:
+        references = (REFERENCES if learner is None else OPPONENT_REFERENCES) if args.references else ()
         print(f"{task}: {len(policies)} polic{'y' if len(policies) == 1 else 'ies'} + {len(references)} reference "
               f"teams on {', '.join(map(str, scenarios))}, {args.episodes} episodes each", flush=True)
         summaries = evaluate(
             task, scenarios, policies, references, args.episodes, args.n_envs, args.seed, max_cycles,
-            deterministic=args.deterministic, device=device,
+            deterministic=args.deterministic, device=device, learner=learner,
             on_result=lambda s: print(f"  {s.scenario} {s.policy}: SR {s.sr:.1f}%  EL {s.el:.1f}  MR {s.mr:.2f}",
                                       flush=True),
         )
-        title = f"{task}, {args.episodes} test episodes per row (95% CI)"
+        side = "" if learner is None else f", {learner} (SR: games the {learner} win)"
+        title = f"{task}{side}, {args.episodes} test episodes per row (95% CI)"
         if args.generalize:
             table = generalization_table(summaries, title=f"Generalisation: {title}")
             figure = plot_generalization(summaries, out_dir / "generalization.png")
@@ -77,12 +102,13 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.render:
         def env_for_gif():
-            return make_env(task, scenarios[0], 1, args.seed, max_cycles)
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner)
 
         teams = [(p.label, model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
                  for p in policies]
         if args.references or not teams:
-            teams.append((METHOD_LABELS["greedy"], greedy_policy(task)))
+            teams.append((METHOD_LABELS["greedy"], greedy_policy(task)) if learner is None
+                         else (METHOD_LABELS["scripted"], scripted_rule()))
         gif = record_episode_gif(env_for_gif, teams, args.render, note=f"seed {args.seed}")
         print(f"GIF of {' | '.join(label for label, _ in teams)} on {scenarios[0]} (seed {args.seed}): {gif}")
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from sb3_rgr import layout
 
-from .actions import validate_actions
+from .actions import SCRIPTED, validate_actions
 from .config import TaskConfig
 from .physics import MOVES, integrate, pair_table
 
@@ -104,8 +104,9 @@ class BatchedTask:
         :param actions: discrete moves of the agents, shape ``(E, N)``, already validated
         :param opponent_actions: ``None`` for the scripted opponents, or the discrete moves of learned ones, an
             integer array ``(E, M)`` of values in ``[0, 5)``: the agents' :data:`~envs.physics.MOVES` scaled by
-            ``opponent_accel``, capped at ``opponent_max_speed``; a removed opponent's move is ignored. Any other
-            shape or value raises ``ValueError``
+            ``opponent_accel``, capped at ``opponent_max_speed``; a removed opponent's move is ignored, and an
+            opponent given :data:`~envs.actions.SCRIPTED` follows the scripted rule. Any other shape or value
+            raises ``ValueError``
         :return: ``reward`` per agent ``(E, N)`` (see :attr:`TaskConfig.reward`), ``opponent_reward`` per opponent
             ``(E, M)`` (:meth:`opponent_outcomes` plus the opposite of the team shaping, 0 for an opponent removed
             before this step) and per-environment arrays ``terminated``, ``truncated``, ``success`` (the team won),
@@ -196,10 +197,14 @@ class BatchedTask:
         if arr.shape != (E, M):
             raise ValueError(f"opponent_actions must have shape (n_envs, n_opponents) = {(E, M)}, got {arr.shape}")
         try:
-            moves = validate_actions(arr, E * M)
+            moves = validate_actions(arr, E * M, allow_scripted=True)
         except ValueError as err:
             raise ValueError(f"opponent_actions: {err}") from None
-        return self._opponent_moves.take(moves).view(np.float64).reshape(E, M, 2)
+        scripted = moves == SCRIPTED
+        accel = self._opponent_moves.take(np.where(scripted, 0, moves)).view(np.float64).reshape(E, M, 2)
+        if scripted.any():
+            accel = np.where(scripted.reshape(E, M, 1), self._opponent_accel(), accel)
+        return accel
 
     def _pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:func:`~envs.physics.pair_table` of agents to opponents at the current positions, ``(N, M, E)`` each.

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from sb3_rgr import layout
 
-from .actions import N_ACTIONS, validate_actions
+from .actions import N_ACTIONS, SCRIPTED, validate_actions
 from .parallel_env import AdversarialParallelEnv
 from .render import render_frame
 from .scripted import greedy_actions
@@ -91,6 +91,7 @@ class NativeVecEnv(VecEnv):
                 self.task.seed(e, s)
         self._game_seeds = [None] * self.n_envs
         self.task.reset(np.arange(self.n_envs))
+        self._new_games(np.arange(self.n_envs))
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return self.observe()
 
@@ -113,16 +114,27 @@ class NativeVecEnv(VecEnv):
         if self.opponent_policy is None:
             team = greedy_actions(team_obs, self._task_name)
         else:
-            team = self.opponent_policy(team_obs)
+            team = self._other_side(self.opponent_policy(team_obs), self.config.n_agents).reshape(-1)
+            scripted = team == SCRIPTED
+            if scripted.any():  # the team's scripted rule is the greedy pursuit
+                team = np.where(scripted, greedy_actions(team_obs, self._task_name), team)
         out = self.task.step(self._other_side(team, self.config.n_agents), actions)
         return out, out["opponent_reward"], out["opponent_success"]
 
     def _other_side(self, moves: np.ndarray, rows_per_game: int) -> np.ndarray:
-        """The other side's ``moves`` (one per row of its observations) as the task's ``(E, rows_per_game)``."""
+        """The other side's ``moves`` (one per row of its observations, :data:`~envs.actions.SCRIPTED` allowed) as
+        the task's ``(E, rows_per_game)``."""
         try:
-            return validate_actions(moves, self.n_envs * rows_per_game).reshape(self.n_envs, rows_per_game)
+            return validate_actions(moves, self.n_envs * rows_per_game, allow_scripted=True).reshape(
+                self.n_envs, rows_per_game)
         except ValueError as err:
             raise ValueError(f"opponent_policy: {err}") from None
+
+    def _new_games(self, games: np.ndarray) -> None:
+        """Tell an opponent policy that draws per game (an :class:`~envs.pool.OpponentPool`) which games start."""
+        reset_games = getattr(self.opponent_policy, "reset_games", None)
+        if reset_games is not None:
+            reset_games(games, self.n_envs)
 
     def step_async(self, actions: np.ndarray | None) -> None:
         """Take the rows' moves; ``None`` lets the opponents' rows follow their scripted rule (their side only)."""
@@ -163,6 +175,7 @@ class NativeVecEnv(VecEnv):
                 info["TimeLimit.truncated"] = truncated
                 info["is_success"] = success
             self.task.reset(ended)
+            self._new_games(ended)
             if every:
                 obs = self.observe()
             else:

@@ -140,7 +140,9 @@ class TaskOptions:
     learn: Side | None = None
     """The side that trains (None: the predators / defenders; prey, attackers: the opponents' side)."""
     opponent_policy: str | None = None
-    """A model .zip or run folder of the other side, frozen in the env (None: that side's scripted rule)."""
+    """The other side, frozen in the env: a model .zip, run folder or pool a.zip,scripted=0.2 (None: its rule)."""
+    self_play: bool = False
+    """Both sides train by turns, each against a pool of the other's snapshots and its scripted rule."""
     reward: Reward | None = None
     """Training reward: individual (per-agent credit) or team (None: individual on predator-prey, else team)."""
     max_cycles: int = _TUNED.max_cycles
@@ -162,13 +164,13 @@ class PPOOptions:
     lr_schedule: Literal["constant", "linear"] = _TUNED.lr_schedule
     """linear: held until --lr-decay-from of each stage, then linearly down to 0."""
     lr_decay_from: float = _TUNED.lr_decay_from
-    """The fraction of each stage's budget where the linear decay starts."""
+    """Fraction of each stage where the linear decay starts."""
     n_minibatches: int = _TUNED.n_minibatches
     """Minibatches per epoch (each holds whole teams)."""
     n_epochs: int = _TUNED.n_epochs
     """PPO epochs per update."""
     gamma: float = _TUNED.gamma
-    """Discount factor (also the individual reward's shaping discount)."""
+    """Discount (also the individual reward's shaping discount)."""
     gae_lambda: float = _TUNED.gae_lambda
     """GAE lambda."""
     clip_range: float = _TUNED.clip_range
@@ -180,11 +182,11 @@ class PPOOptions:
     max_grad_norm: float = _TUNED.max_grad_norm
     """Gradient clipping norm."""
     pred_coef: float = _TUNED.pred_coef
-    """Weight of the auxiliary opponent-prediction loss (cpf-rgr)."""
+    """Weight of the opponent-prediction loss (cpf-rgr)."""
     beta: float = _TUNED.beta
     """Weight of the intrinsic prediction reward (cpf-rgr)."""
     intrinsic_sign: float = _TUNED.intrinsic_sign
-    """-1 rewards accurate prediction, +1 rewards surprise (cpf-rgr)."""
+    """-1 rewards accurate prediction, +1 surprise (cpf-rgr)."""
 
 
 @dataclass
@@ -319,6 +321,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "reward", "critic", "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps",
     "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates", "learn", "opponent_policy",
+    "self_play",
 )
 
 REMOVED_OPTIONS: dict[str, object] = {"clock": False, "shaping_gamma": None, "critic_view": "policy"}
@@ -423,6 +426,30 @@ def learner_scenario(args: TrainArgs, scenario: Scenario) -> Scenario:
     return scenario if team_learns(args) else Scenario(scenario.n_opponents, scenario.n_agents)
 
 
+def parse_opponent_pool(text: str) -> list[tuple[str | None, float]]:
+    """``--opponent-policy`` as ``(model or None for the scripted rule, share)`` pairs: members separated by commas,
+    ``scripted`` for the side's rule, each optionally ``=SHARE``; the members without a share split the rest evenly
+    (``"scripted=0.25,a.zip,b.zip"`` -> 0.25, 0.375, 0.375)."""
+    members: list[tuple[str | None, float | None]] = []
+    for item in (part.strip() for part in text.split(",")):
+        target, _, share = item.rpartition("=") if "=" in item else (item, "", "")
+        if not target:
+            raise CLIError(f"--opponent-policy {text}: write members as MODEL or MODEL=SHARE, comma-separated")
+        try:
+            value = float(share) if share else None
+        except ValueError:
+            raise CLIError(f"--opponent-policy {text}: the share of {target} must be a number, got {share!r}") from None
+        if value is not None and not 0 <= value <= 1:
+            raise CLIError(f"--opponent-policy {text}: a share must be in [0, 1], got {value}")
+        members.append((None if target == "scripted" else target, value))
+    given = sum(v for _, v in members if v is not None)
+    open_shares = [m for m in members if m[1] is None]
+    if given > 1 + 1e-9 or (not open_shares and abs(given - 1) > 1e-9):
+        raise CLIError(f"--opponent-policy {text}: the shares must sum to 1, got {given:g}")
+    rest = (1 - given) / len(open_shares) if open_shares else 0.0
+    return [(target, rest if value is None else value) for target, value in members]
+
+
 def parse_stage_learning_rates(text: str) -> list[float]:
     """``"1e-3,3e-4"`` -> ``[0.001, 0.0003]``; an empty string gives an empty list."""
     try:
@@ -500,6 +527,14 @@ def validate_train(args: TrainArgs) -> None:
     _require(team_learns(args) or args.reward in (None, "team"),
              f"--reward {args.reward}: the {args.learn} are paid the opposite of the team reward; drop --reward")
     _require(team_learns(args) or args.backend == "native", f"--learn {args.learn} needs --backend native")
+    if args.self_play:
+        for name, value, default in (("learn", args.learn, None), ("opponent_policy", args.opponent_policy, None),
+                                     ("curriculum", args.curriculum, ""), ("init_from", args.init_from, None),
+                                     ("rank_scenarios", args.rank_scenarios, ""), ("preset", args.preset, "none"),
+                                     ("backend", args.backend, "native")):
+            _require(value in (default, recipes.SIDES[args.task][0]) if name == "learn" else value == default,
+                     f"--self-play trains both sides on one scenario: drop --{name.replace('_', '-')}")
+        _require(args.total_timesteps is not None, "--self-play needs --total-timesteps (each side's budget)")
     stages = stages_of(args)
     for name in ("n_envs", "n_steps", "n_minibatches", "n_epochs", "hidden_dim", "n_heads", "max_cycles",
                  "checkpoint_every", "keep_checkpoints", "eval_envs"):
@@ -607,6 +642,8 @@ class EvalTargets:
     """Fewer and more opponents and agents around the trained scenario (the paper's Table III / Fig. 4)."""
     references: bool = True
     """Add the random and the greedy scripted team as reference rows."""
+    cross_play: bool = False
+    """Play every given policy of the team against every given policy of the opponents, scripted rules included."""
 
 
 @dataclass

@@ -12,6 +12,7 @@ from .config import (
     TrainArgs,
     init_model_path,
     learner_scenario,
+    parse_opponent_pool,
     parse_scenarios,
     stage_mixes,
     stages_of,
@@ -61,14 +62,23 @@ def frozen_policy(path: str | Path, device: str = "cpu"):
     return _FROZEN[key]
 
 
-def side_kwargs(args: TrainArgs) -> dict:
+def side_kwargs(args: TrainArgs, seed: int = 0) -> dict:
     """:func:`make_env`'s side options of a run: the side that learns and, with ``--opponent-policy``, the frozen
-    policy of the other side (its ``--init-from``-style path resolved to a model file)."""
+    policy of the other side (a run folder resolved to its model file), or the pool of them, whose draws ``seed``
+    seeds."""
     opponent = None
     if args.opponent_policy is not None:
+        from envs import OpponentPool
+
         from .runs import resolve_policy
 
-        opponent = frozen_policy(resolve_policy(args.opponent_policy, task=args.task).model_path)
+        members = parse_opponent_pool(args.opponent_policy)
+        policies = [None if target is None else frozen_policy(resolve_policy(target, task=args.task).model_path)
+                    for target, _ in members]
+        if len(members) == 1 and policies[0] is not None:
+            opponent = policies[0]
+        else:
+            opponent = OpponentPool(policies, [share for _, share in members], seed=seed)
     return dict(learner=args.learn, opponent_policy=opponent)
 
 

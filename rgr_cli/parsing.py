@@ -28,6 +28,7 @@ from .config import (
     TrainCommand,
     default_workers,
     learner_side,
+    parse_opponent_pool,
     preset_defaults,
     validate_eval,
     validate_train,
@@ -91,16 +92,19 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
 
 
 def _check_opponent_policy(args: TrainArgs) -> None:
-    """``--opponent-policy`` must play the other side of the run's task."""
-    ref = runs.resolve_policy(args.opponent_policy)
+    """Every model of ``--opponent-policy`` must play the other side of the run's task."""
     learner = learner_side(args)
     other = next(side for side in recipes.SIDES[args.task] if side != learner)
-    plays = ref.side or recipes.SIDES[ref.task][0]
-    if ref.task != args.task:
-        raise CLIError(f"--opponent-policy {args.opponent_policy} plays {ref.task}, not {args.task}")
-    if plays != other:
-        raise CLIError(f"--opponent-policy {args.opponent_policy} plays the {plays}; the {learner} learn against "
-                       f"a policy of the {other}")
+    for target, _ in parse_opponent_pool(args.opponent_policy):
+        if target is None:
+            continue
+        ref = runs.resolve_policy(target)
+        plays = ref.side or recipes.SIDES[ref.task][0]
+        if ref.task != args.task:
+            raise CLIError(f"--opponent-policy {target} plays {ref.task}, not {args.task}")
+        if plays != other:
+            raise CLIError(f"--opponent-policy {target} plays the {plays}; the {learner} learn against a policy of "
+                           f"the {other}")
 
 
 def parse_eval(argv: Sequence[str]) -> EvalArgs:

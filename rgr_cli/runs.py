@@ -36,9 +36,11 @@ RUNS_ROOT = Path("runs")
 
 
 def run_name(args: TrainArgs) -> str:
-    """CleanRL-style ``{task}__{method}__{seed}__{unix time}``; a run of the opponents' side names it after the
-    task (``predator-prey-prey__...``)."""
+    """CleanRL-style ``{task}__{method}__{seed}__{unix time}``; a run of the opponents' side, or of both, says so
+    after the task (``predator-prey-prey__...``, ``predator-prey-self-play__...``)."""
     task = args.task if args.learn in (None, recipes.SIDES[args.task][0]) else f"{args.task}-{args.learn}"
+    if args.self_play:
+        task = f"{args.task}-self-play"
     return f"{task}__{args.method}__{args.seed}__{int(time.time())}"
 
 

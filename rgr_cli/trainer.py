@@ -20,6 +20,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import ConstantSchedule
 
+from sb3_rgr import recipes
+
 from . import runs
 from .checkpoints import CheckpointError, CheckpointManager, atomic_write_bytes, model_archive
 from .config import (
@@ -227,6 +229,8 @@ class Trainer:
         args, scenario, budget = self.args, self.stages[s], self.budgets[s]
         written = stage_label(stage_mixes(args)[s])
         label = f"stage {s + 1}/{len(self.stages)} {written}" if len(self.stages) > 1 else written
+        if args.learn not in (None, recipes.SIDES[args.task][0]):
+            label = f"{args.learn} {label}"
         self.progress.set_stage(label)
         resuming = self.resume_from is not None and s == self.state.stage and not self.state.stage_done
         seed = args.seed + 1000 * s + (self.state.updates if resuming else 0) + 7919 * self.rank
@@ -235,7 +239,7 @@ class Trainer:
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
         mine = rank_scenario(args, s, self.rank)
         env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=args.gamma, **side_kwargs(args))
+                       gamma=args.gamma, **side_kwargs(args, seed))
         if resuming:
             from sb3_rgr import RGRPPO
 

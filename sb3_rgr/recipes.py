@@ -190,6 +190,20 @@ OPPONENT_SIDE_SETTINGS: dict[str, Any] = dict(nearest_allies=None, nearest_oppon
 """The opponents' side has no tuned locality of its own: every fellow opponent and every agent in view."""
 
 
+@dataclass(frozen=True)
+class SelfPlaySettings:
+    """How ``train.py --self-play`` splits a run into turns and draws each side's opponents."""
+
+    generations: int = 4
+    """Turns per side: each trains ``--total-timesteps / generations`` env steps per turn."""
+    scripted_share: float = 0.25
+    """The share of games, at every reset, in which the other side plays its scripted rule rather than a snapshot
+    (so that nothing learned against the rule is lost); the snapshots share the rest evenly."""
+
+
+SELF_PLAY = SelfPlaySettings()
+
+
 def tuned(task: str, side: str | None = None) -> Settings:
     """train.py's default settings on ``task`` for ``side`` (``None``: the team): :data:`TUNED` with the task's
     :data:`TASK_SETTINGS` for the team, with :data:`OPPONENT_SIDE_SETTINGS` for the opponents."""

@@ -206,7 +206,7 @@ def test_the_individual_team_reward_leaves_the_opponents_table():
 
 @pytest.mark.parametrize("bad,why", [
     (np.zeros((1, 3), np.int64), "shape"), (np.zeros(2, np.int64), "shape"), (np.array([[0, 5]]), "outside"),
-    (np.array([[-1, 0]]), "outside"), (np.array([[0.5, 1.0]]), "integers"),
+    (np.array([[-2, 0]]), "outside"), (np.array([[0.5, 1.0]]), "integers"),
 ])
 def test_bad_opponent_actions_raise_one_clear_line(bad, why):
     t = make_task("predator-prey", 2, 2)
