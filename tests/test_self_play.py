@@ -154,3 +154,17 @@ def test_a_killed_tiny_self_play_run_resumes_to_the_exact_budget_of_every_phase(
         (t, o) for t in ("Greedy (scripted)", "self-play predators") for o in ("Scripted rule", "self-play prey")}
     assert all(c["episodes"] == 20 and 0 <= c["catch_rate"] <= 100 for c in cells)
     assert (run / "eval" / "cross_play.png").stat().st_size > 0
+
+    # evaluate.py on the same files: the prey alone beside their side's references, then a cross-play.
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    prey, out = str(run / "phases" / "g3_prey"), tmp_path / "eval"
+    assert evaluate.main([prey, "--episodes", "10", "--n-envs", "5", "--out-dir", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["policy"] for r in rows] == ["CPF-RGR", "Scripted rule", "Random"]
+    shipped = str(ROOT / "models" / "predator-prey_mlp_5v2.zip")
+    assert evaluate.main([shipped, prey, "--cross-play", "--episodes", "10", "--n-envs", "5", "--out-dir",
+                          str(out)]) == 0
+    cells = json.loads((out / "cross_play.json").read_text())
+    assert len(cells) == 4 and {c["team"] for c in cells} == {"Greedy (scripted)", "mlp predator-prey_mlp_5v2.zip"}
