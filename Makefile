@@ -17,7 +17,7 @@ train: $(VENV)/.installed
 # Three workers on two cores: the slow tests wait on child processes (train.py, Ray trials, kills and resumes) for
 # much of their time, so a third worker fills the idle core (fresh clones: 6.9-8.3 min with -n 2, 6.8-7.4 with -n 3).
 test: $(VENV)/.installed
-	WANDB_MODE=disabled $(PY) -m pytest -q -n 3
+	WANDB_MODE=disabled $(PY) -m pytest -q -n 4
 
 # The edit loop's tier, under a minute on two cores (CPU-bound, so one worker per core): every module imported, every script's --help, one tiny
 # train -> evaluate (tests/test_smoke.py) and the other tests not marked slow.
