@@ -119,6 +119,11 @@ def cross_play_tables(cells: Sequence[Cell], title: str) -> str:
     return "\n\n".join(parts)
 
 
+def cell_records(cells: Sequence[Cell]) -> list[dict]:
+    """One flat record per cell: team, opponent and the summary's fields."""
+    return [{"team": c.team, "opponent": c.opponent, **c.summary.as_dict()} for c in cells]
+
+
 def write_cross_play(cells: Sequence[Cell], out_dir: str | os.PathLike, markdown: str,
                      stem: str = "cross_play") -> dict[str, Path]:
     """Write ``{stem}.md``, ``.csv`` and ``.json`` (one record per cell: team, opponent and the summary's fields)
@@ -128,7 +133,7 @@ def write_cross_play(cells: Sequence[Cell], out_dir: str | os.PathLike, markdown
     paths = {kind: out / f"{stem}.{ext}" for kind, ext in
              (("markdown", "md"), ("csv", "csv"), ("json", "json"), ("figure", "png"))}
     _atomic_write(paths["markdown"], markdown + "\n")
-    records = [{"team": c.team, "opponent": c.opponent, **c.summary.as_dict()} for c in cells]
+    records = cell_records(cells)
     tmp = paths["csv"].with_name(f".{stem}.csv.tmp-{os.getpid()}")
     with open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(records[0]) if records else ["team", "opponent"])

@@ -54,13 +54,15 @@ def pool_text(snapshots: list[Path], scripted_share: float) -> str:
     return ",".join([f"scripted={scripted_share:g}", *(str(path) for path in snapshots)])
 
 
-def phases(args: TrainArgs, run_dir: Path) -> list[Phase]:
-    """Every phase of the self-play run ``args`` in ``run_dir``, in the order they train."""
+def phases(args: TrainArgs, run_dir: Path, name: str | None = None) -> list[Phase]:
+    """Every phase of the self-play run ``args`` in ``run_dir``, in the order they train (with ``--track``, in the
+    W&B group ``--wandb-group``, else ``name``)."""
     team, opponents = recipes.SIDES[args.task]
     settings = recipes.SELF_PLAY
     budget = phase_budget(args)
-    shared = {name: getattr(args, name) for name in RUN_FIELDS}
-    bases = {team: dataclasses.replace(args, self_play=False),
+    shared = {field: getattr(args, field) for field in RUN_FIELDS}
+    shared["wandb_group"] = args.wandb_group or name
+    bases = {team: dataclasses.replace(args, self_play=False, wandb_group=shared["wandb_group"]),
              opponents: dataclasses.replace(train_defaults(args.task, opponents), **shared)}
     snapshots: dict[str, list[Path]] = {team: [], opponents: []}
     out = []
@@ -91,7 +93,7 @@ def run_self_play(invocation: TrainInvocation) -> int:
                        "--run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     runs.save_config(run_dir, args, invocation.name)
-    plan = phases(args, run_dir)
+    plan = phases(args, run_dir, invocation.name)
     print(f"self-play {invocation.name}: {args.method} on {args.task}, {len(plan)} phases of {phase_budget(args)} "
           f"env steps, {recipes.SELF_PLAY.generations} per side -> {run_dir}", flush=True)
     for i, phase in enumerate(plan):
@@ -104,17 +106,18 @@ def run_self_play(invocation: TrainInvocation) -> int:
         status = run_training(TrainInvocation(phase.args, folder, f"{invocation.name}-{phase.name}", resume))
         if status:
             return status
-    evaluate_self_play(args, run_dir, plan)
+    evaluate_self_play(args, run_dir, plan, invocation.name)
     return 0
 
 
-def evaluate_self_play(args: TrainArgs, run_dir: Path, plan: list[Phase]) -> None:
+def evaluate_self_play(args: TrainArgs, run_dir: Path, plan: list[Phase], name: str) -> None:
     """Cross-play of the scripted rules and the last snapshot of each side on the run's scenario, written to
-    ``RUN/eval/cross_play.*`` (nothing when ``--eval-episodes 0``)."""
+    ``RUN/eval/cross_play.*`` and, with ``--track``, logged to a W&B run of the group (nothing when
+    ``--eval-episodes 0``)."""
     if not args.eval_episodes:
         return
     from .config import stages_of
-    from .crossplay import Player, cross_play, cross_play_tables, players, write_cross_play
+    from .crossplay import Player, cell_records, cross_play, cross_play_tables, players, write_cross_play
     from .model import resolve_device
     from .training import TEST_SEED
 
@@ -132,3 +135,12 @@ def evaluate_self_play(args: TrainArgs, run_dir: Path, plan: list[Phase]) -> Non
     paths = write_cross_play(cells, run_dir / runs.EVAL, table)
     print(table)
     print(f"written: {', '.join(str(p) for p in paths.values())}")
+    if args.track:
+        from .tracking import Tracker
+
+        tracker = Tracker(run_dir, f"{name}-cross-play", dataclasses.asdict(args), [args.task, "self-play"],
+                          args.wandb_project, args.wandb_entity, resume=False, group=args.wandb_group or name)
+        try:
+            tracker.log_cross_play(paths["figure"], cell_records(cells))
+        finally:
+            tracker.finish()

@@ -96,6 +96,12 @@ class Tracker:
         video = self.wandb.Video(str(path), caption=caption, format="gif")
         self.run.log({"media/episode": video, "media/env_steps": env_steps})
 
+    def log_cross_play(self, figure: Path, records: list[dict[str, Any]]) -> None:
+        """Log a cross-play heat map (``media/cross_play``) and its cells as a table (``eval/cross_play``)."""
+        columns = list(records[0]) if records else ["team", "opponent"]
+        table = self.wandb.Table(columns=columns, data=[[r[c] for c in columns] for r in records])
+        self.run.log({"media/cross_play": self.wandb.Image(str(figure)), "eval/cross_play": table})
+
     def finish(self, exit_code: int = 0) -> None:
         """Close the run and stop W&B's service process so nothing outlives the trainer."""
         try:

@@ -168,3 +168,39 @@ def test_a_killed_tiny_self_play_run_resumes_to_the_exact_budget_of_every_phase(
                           str(out)]) == 0
     cells = json.loads((out / "cross_play.json").read_text())
     assert len(cells) == 4 and {c["team"] for c in cells} == {"Greedy (scripted)", "mlp predator-prey_mlp_5v2.zip"}
+
+
+def _cells():
+    from rgr_cli.crossplay import Cell
+    from rgr_cli.stats import summarize
+
+    episodes = dict(returns=[1.0, 2.0, 0.5], lengths=[10, 20, 50], successes=[True, True, False], caught=[2, 2, 1],
+                    opponents=[2, 2, 2], capture_steps=[15, 30, 9], timeouts=[False, False, True])
+    return [Cell(t, o, summarize(t, "greedy", "predator-prey", "5v2", **episodes))
+            for t in ("A", "B") for o in ("x", "y")]
+
+
+def test_cross_play_tables_give_each_figure_apart():
+    from rgr_cli.crossplay import cross_play_tables
+
+    text = cross_play_tables(_cells(), "title")
+    assert text.count("| team \\ opponents | x") == 3  # SR, catch rate, time to capture
+    # 5 of 6 prey caught over 3 episodes: the mean of 100, 100 and 50; 54 steps over 5 captures.
+    assert "83.3 ±" in text and "| 10.8" in text
+
+
+@pytest.mark.slow
+def test_the_cross_play_heat_map_and_table_go_to_wandb(tmp_path, monkeypatch):
+    from rgr_cli.crossplay import cell_records, plot_cross_play
+    from rgr_cli.tracking import Tracker
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    figure = plot_cross_play(_cells(), tmp_path / "cross_play.png")
+    tracker = Tracker(tmp_path, "cross-play", {}, ["predator-prey"], "sb3-rgr", None, resume=False)
+    try:
+        tracker.log_cross_play(figure, cell_records(_cells()))
+    finally:
+        tracker.finish()
+    (offline,) = (tmp_path / "wandb").glob("offline-run-*")
+    assert list(offline.glob("files/media/images/media/cross_play_*.png"))
+    assert list(offline.glob("files/media/table/eval/cross_play_*.table.json"))
