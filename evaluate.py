@@ -29,10 +29,11 @@ def main(argv: list[str] | None = None) -> int:
     from pathlib import Path
 
     from rgr_cli import runs
-    from rgr_cli.config import DEFAULT_SIZES, METHOD_LABELS, Scenario, parse_scenarios
+    from rgr_cli.config import DEFAULT_SIZES, METHOD_LABELS, Scenario, parse_scenarios, train_defaults
     from rgr_cli.evaluation import OPPONENT_REFERENCES, REFERENCES, evaluate, generalization_scenarios
     from rgr_cli.media import record_episode_gif
     from rgr_cli.model import load_for_eval, make_env, resolve_device
+    from rgr_cli.parsing import check_opponent_policy
     from rgr_cli.plots import plot_generalization, plot_training_curves
     from rgr_cli.rollout import greedy_policy, model_policy, scripted_rule
     from rgr_cli.tables import generalization_table, results_table, write_results
@@ -50,6 +51,16 @@ def main(argv: list[str] | None = None) -> int:
     if len(learners) > 1 and not args.cross_play:
         raise CLIError("the policies play different sides; compare them with --cross-play")
     learner = next(iter(learners)) if learners and not args.cross_play else None
+    opponents = None
+    if args.opponent_policy is not None:
+        from rgr_cli.model import side_kwargs
+
+        if args.cross_play:
+            raise CLIError("--cross-play takes every policy of both sides as RUN_DIR_OR_MODEL; drop --opponent-policy")
+        side_args = dataclasses.replace(train_defaults(task), task=task, learn=learner,
+                                        opponent_policy=args.opponent_policy)
+        check_opponent_policy(side_args)
+        opponents = side_kwargs(side_args, args.seed)["opponent_policy"]
     trained = policies[0].trained_on if policies else Scenario(*DEFAULT_SIZES[task])
     base = Scenario(args.agents or trained.n_agents, args.opponents or trained.n_opponents)
     scenarios = parse_scenarios(args.scenarios) or (generalization_scenarios(base) if args.generalize else [base])
@@ -84,11 +95,13 @@ def main(argv: list[str] | None = None) -> int:
               f"teams on {', '.join(map(str, scenarios))}, {args.episodes} episodes each", flush=True)
         summaries = evaluate(
             task, scenarios, policies, references, args.episodes, args.n_envs, args.seed, max_cycles,
-            deterministic=args.deterministic, device=device, learner=learner,
+            deterministic=args.deterministic, device=device, learner=learner, opponent_policy=opponents,
             on_result=lambda s: print(f"  {s.scenario} {s.policy}: SR {s.sr:.1f}%  EL {s.el:.1f}  MR {s.mr:.2f}",
                                       flush=True),
         )
         side = "" if learner is None else f", {learner} (SR: games the {learner} win)"
+        if args.opponent_policy is not None:
+            side += f", against {args.opponent_policy}"
         title = f"{task}{side}, {args.episodes} test episodes per row (95% CI)"
         if args.generalize:
             table = generalization_table(summaries, title=f"Generalisation: {title}")
@@ -102,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.render:
         def env_for_gif():
-            return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner)
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner, opponent_policy=opponents)
 
         teams = [(p.label, model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
                  for p in policies]

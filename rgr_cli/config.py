@@ -644,6 +644,8 @@ class EvalTargets:
     """Add the random and the greedy scripted team as reference rows."""
     cross_play: bool = False
     """Play every given policy of the team against every given policy of the opponents, scripted rules included."""
+    opponent_policy: str | None = None
+    """The other side of the policies tested, frozen: a model .zip, run folder or pool (None: its scripted rule)."""
 
 
 @dataclass

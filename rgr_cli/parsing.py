@@ -84,14 +84,14 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
         args = dataclasses.replace(args, workers=default_workers(args))
     validate_train(args)
     if args.opponent_policy is not None:
-        _check_opponent_policy(args)
+        check_opponent_policy(args)
     if saved is None:
         name = runs.run_name(args)
         run_dir = Path(args.run_dir) if args.run_dir else runs.RUNS_ROOT / name
     return TrainInvocation(args, run_dir, name, saved is not None)
 
 
-def _check_opponent_policy(args: TrainArgs) -> None:
+def check_opponent_policy(args: TrainArgs) -> None:
     """Every model of ``--opponent-policy`` must play the other side of the run's task."""
     learner = learner_side(args)
     other = next(side for side in recipes.SIDES[args.task] if side != learner)

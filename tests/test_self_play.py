@@ -164,6 +164,9 @@ def test_a_killed_tiny_self_play_run_resumes_to_the_exact_budget_of_every_phase(
     rows = json.loads((out / "results.json").read_text())
     assert [r["policy"] for r in rows] == ["CPF-RGR", "Scripted rule", "Random"]
     shipped = str(ROOT / "models" / "predator-prey_mlp_5v2.zip")
+    assert evaluate.main([prey, "--opponent-policy", shipped, "--episodes", "10", "--n-envs", "5", "--out-dir",
+                          str(out), "--no-references"]) == 0
+    assert "against" in (out / "results.md").read_text()
     assert evaluate.main([shipped, prey, "--cross-play", "--episodes", "10", "--n-envs", "5", "--out-dir",
                           str(out)]) == 0
     cells = json.loads((out / "cross_play.json").read_text())
