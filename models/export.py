@@ -1,8 +1,12 @@
 """Copy a finished run's final policy into ``models/`` as ``{task}_{method}_{NvM}.zip`` (its last stage's scenario).
 
+A policy of the opponents' side adds its side (``predator-prey_cpf-rgr_5v2_prey.zip``) and ``--tag`` a last part
+that says how it was trained (``--tag self-play``: ``predator-prey_cpf-rgr_5v2_self-play.zip``).
+
     python models/export.py runs/paper_presets/TRIAL                          # a study trial's final policy
     python models/export.py runs/paper_presets/TRIAL/stages/stage1_5v2.zip    # a curriculum's first stage
     python models/export.py runs/my_run --set nearest_opponents=2
+    python models/export.py runs/self_play/phases/g3_prey --tag self-play
 
 A model archive instead of a run folder exports that archive: a curriculum keeps every stage's model under
 ``stages/``, so its first stage (the default run where the curriculum starts with it) ships beside its final one.
@@ -43,13 +47,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", type=_setting, action="append", default=[], metavar="NAME=VALUE",
                         help=f"change a saved locality setting ({', '.join(SETTABLE)})")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "models")
+    parser.add_argument("--tag", default="", help="a last part of the file name: how the policy was trained")
     opts = parser.parse_args(argv)
 
     import torch as th
 
     from rgr_cli.checkpoints import TRAINER_MEMBER, model_archive
     from rgr_cli.sweep.archive import portable
-    from sb3_rgr import RGRPPO
+    from sb3_rgr import RGRPPO, recipes
     from sb3_rgr.transfer import saved_policy_kwargs
 
     th.set_num_threads(1)
@@ -65,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     if overrides:
         state["args"] = {**state["args"], **overrides}
         state["exported_with"] = overrides
-    target = opts.out_dir / f"{state['task']}_{state['method']}_{state['scenario']}.zip"
+    side = state["args"].get("learn")
+    parts = [state["task"], state["method"], state["scenario"]]
+    parts += [side] if side not in (None, recipes.SIDES[state["task"]][0]) else []
+    parts += [opts.tag] if opts.tag else []
+    target = opts.out_dir / f"{'_'.join(parts)}.zip"
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_bytes(model_archive(model, state))
     print(f"{source} -> {target} ({target.stat().st_size / 1e6:.2f} MB)")

@@ -95,6 +95,8 @@ def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
         seed=TEST_SEED, max_cycles=args.max_cycles, device=resolve_device(args.device), **side_kwargs(args),
     )
     side = "" if team_learns(args) else f", {args.learn} learning (SR: games the {args.learn} win)"
+    if args.opponent_policy is not None:
+        side += f", against {args.opponent_policy}"
     table = results_table(summaries, title=f"{args.task}{side}, {args.eval_episodes} test episodes (95% CI)")
     paths = write_results(summaries, run_dir / runs.EVAL, table)
     print(table)

@@ -15,6 +15,7 @@ sys.path.insert(0, str(ROOT))
 from rgr_cli import runs  # noqa: E402
 from rgr_cli.config import Scenario  # noqa: E402
 from rgr_cli.evaluation import evaluate  # noqa: E402
+from sb3_rgr import recipes  # noqa: E402
 
 th.set_num_threads(1)
 MODELS = sorted((ROOT / "models").glob("*.zip"))
@@ -26,10 +27,12 @@ def test_models_are_shipped_small_and_named_by_scenario():
     assert sum(p.stat().st_size for p in MODELS) < 20e6
     readme = (ROOT / "models" / "README.md").read_text()
     for path in MODELS:
-        task, method, scenario = path.stem.split("_")
+        task, method, scenario, *rest = path.stem.split("_")
         Scenario.parse(scenario)
         ref = runs.resolve_policy(str(path))
         assert (ref.task, ref.method, str(ref.trained_on)) == (task, method, scenario)
+        side = rest[0] if rest and rest[0] in recipes.SIDES[task] else recipes.SIDES[task][0]
+        assert (ref.side or recipes.SIDES[task][0]) == side, path.name
         assert path.name in readme, f"{path.name} has no row (and no command) in models/README.md"
 
 
@@ -39,8 +42,15 @@ def test_every_model_loads_and_wins_on_its_scenario(path):
     and CPF-RGR and MLP files above the greedy team. TRANSFER files are the baseline as trained, not a winner: its
     predator-prey preset final plays 15v5 below greedy (61.7 against 72.7 % over 1000 episodes, models/README.md;
     60 % on these 50), so they are held to the floor only. The weakest file held to greedy, the MLP on predator-prey
-    5v2 (92.0 %), leads it by 23 points."""
+    5v2 (92.0 %), leads it by 23 points. A file of the opponents' side plays against the greedy team, above that
+    side's random moves."""
     ref = runs.resolve_policy(str(path))
+    if not ref.plays_team:
+        # The opponents' side against the greedy team: above random moves of that side.
+        trained, rand = evaluate(ref.task, [ref.trained_on], [ref], ["random"], EPISODES, 25, seed=10_000,
+                                 max_cycles=ref.max_cycles, learner=ref.side)
+        assert trained.sr > rand.sr, (trained.sr, rand.sr)
+        return
     trained, greedy = evaluate(ref.task, [ref.trained_on], [ref], ["greedy"], EPISODES, 25, seed=10_000,
                                max_cycles=ref.max_cycles)
     assert trained.episodes == greedy.episodes == EPISODES
