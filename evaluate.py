@@ -117,12 +117,14 @@ def main(argv: list[str] | None = None) -> int:
         def env_for_gif():
             return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner, opponent_policy=opponents)
 
-        teams = [(p.label, model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
+        teams = [(p.label if learner is None else f"{p.label} {learner}",
+                  model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
                  for p in policies]
         if args.references or not teams:
             teams.append((METHOD_LABELS["greedy"], greedy_policy(task)) if learner is None
                          else (METHOD_LABELS["scripted"], scripted_rule()))
-        gif = record_episode_gif(env_for_gif, teams, args.render, note=f"seed {args.seed}")
+        against = "" if args.opponent_policy is None else f" · against {Path(args.opponent_policy).name}"
+        gif = record_episode_gif(env_for_gif, teams, args.render, note=f"seed {args.seed}{against}")
         print(f"GIF of {' | '.join(label for label, _ in teams)} on {scenarios[0]} (seed {args.seed}): {gif}")
 
     if args.plot:
