@@ -81,8 +81,11 @@ def run_trial(config: dict[str, Any], archive: str | None = None, workdir: str =
     run_dir = trial_run_dir(config)
     argv = trial_argv(config, run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
+    # Ray runs a trial in a folder of its own: the relative paths of the train.py options (--init-from,
+    # --opponent-policy) are the sweep's, so the trial runs in the sweep's working directory.
     with open(run_dir.with_name(run_dir.name + LOG_SUFFIX), "a") as log, \
-            contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            contextlib.redirect_stdout(log), contextlib.redirect_stderr(log), \
+            contextlib.chdir(workdir) if workdir else contextlib.nullcontext():
         rows = finished_results(run_dir)
         if rows is None:
             if (run_dir / runs.CONFIG).is_file():
