@@ -3,12 +3,10 @@ side included, on the same seeded test episodes."""
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,7 @@ from .model import frozen_policy, load_for_eval, make_env
 from .rollout import greedy_policy, model_policy, run_episodes
 from .runs import PolicyRef
 from .stats import Summary, summarize
-from .tables import _atomic_write, _markdown, fmt_sr
+from .tables import _markdown, fmt_sr, write_records
 
 
 @dataclass(frozen=True)
@@ -128,21 +126,9 @@ def write_cross_play(cells: Sequence[Cell], out_dir: str | os.PathLike, markdown
                      stem: str = "cross_play") -> dict[str, Path]:
     """Write ``{stem}.md``, ``.csv`` and ``.json`` (one record per cell: team, opponent and the summary's fields)
     and the heat map ``{stem}.png`` to ``out_dir``; return their paths."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {kind: out / f"{stem}.{ext}" for kind, ext in
-             (("markdown", "md"), ("csv", "csv"), ("json", "json"), ("figure", "png"))}
-    _atomic_write(paths["markdown"], markdown + "\n")
-    records = cell_records(cells)
-    tmp = paths["csv"].with_name(f".{stem}.csv.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]) if records else ["team", "opponent"])
-        writer.writeheader()
-        writer.writerows(records)
-    os.replace(tmp, paths["csv"])
-    clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in records]
-    _atomic_write(paths["json"], json.dumps(clean, indent=2))
-    plot_cross_play(cells, paths["figure"])
+    columns = ["team", "opponent", *(f.name for f in fields(Summary))]
+    paths = write_records(cell_records(cells), columns, out_dir, markdown, stem)
+    paths["figure"] = plot_cross_play(cells, Path(out_dir) / f"{stem}.png")
     return paths
 
 

@@ -96,19 +96,24 @@ def _atomic_write(path: Path, text: str) -> None:
 def write_results(summaries: Sequence[Summary], out_dir: str | os.PathLike, markdown: str,
                   stem: str = "results") -> dict[str, Path]:
     """Write ``{stem}.md``, ``{stem}.csv`` and ``{stem}.json`` to ``out_dir``; return their paths."""
+    return write_records([s.as_dict() for s in summaries], [f.name for f in fields(Summary)], out_dir, markdown,
+                         stem)
+
+
+def write_records(records: Sequence[dict], columns: Sequence[str], out_dir: str | os.PathLike, markdown: str,
+                  stem: str) -> dict[str, Path]:
+    """Write the table ``markdown`` to ``{stem}.md`` and the flat ``records`` to ``{stem}.csv`` (``columns``) and
+    ``{stem}.json`` (NaN as null) in ``out_dir``, each atomically; return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out / f"{stem}.md", "csv": out / f"{stem}.csv", "json": out / f"{stem}.json"}
     _atomic_write(paths["markdown"], markdown + "\n")
-    names = [f.name for f in fields(Summary)]
     tmp = paths["csv"].with_name(f".{stem}.csv.tmp-{os.getpid()}")
     with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=names)
+        writer = csv.DictWriter(fh, fieldnames=list(columns))
         writer.writeheader()
-        for s in summaries:
-            writer.writerow(s.as_dict())
+        writer.writerows(records)
     os.replace(tmp, paths["csv"])
-    payload = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in s.as_dict().items()}
-               for s in summaries]
+    payload = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in records]
     _atomic_write(paths["json"], json.dumps(payload, indent=2))
     return paths
