@@ -22,7 +22,9 @@ from .folders import finished_results
 
 FIELDS = ("task", "scenario", "method", "label", "seed", "n_seeds", "episodes", "mr", "mr_ci", "sr", "sr_low",
           "sr_high", "el", "el_ci", "run_dir")
-REFERENCE_METHODS = ("greedy", "random")
+REFERENCE_METHODS = ("greedy", "scripted", "random")
+"""The reference rows a trial's results carry: the team's greedy and random teams, or, for a trial of the opponents'
+side (``--learn prey``), that side's scripted rule and random moves."""
 
 
 def seed_row(point: Point, row: dict[str, Any]) -> dict[str, Any]:
