@@ -111,14 +111,15 @@ class NativeVecEnv(VecEnv):
             out = self.task.step(actions, moves)
             return out, out["reward"], out["success"]
         team_obs = self.task.observe()
+        shape = (self.n_envs, self.config.n_agents)
         if self.opponent_policy is None:
-            team = greedy_actions(team_obs, self._task_name)
+            team = greedy_actions(team_obs, self._task_name).reshape(shape)
         else:
-            team = self._other_side(self.opponent_policy(team_obs), self.config.n_agents).reshape(-1)
+            team = self._other_side(self.opponent_policy(team_obs), self.config.n_agents)
             scripted = team == SCRIPTED
             if scripted.any():  # the team's scripted rule is the greedy pursuit
-                team = np.where(scripted, greedy_actions(team_obs, self._task_name), team)
-        out = self.task.step(self._other_side(team, self.config.n_agents), actions)
+                team = np.where(scripted, greedy_actions(team_obs, self._task_name).reshape(shape), team)
+        out = self.task.step(team, actions)
         return out, out["opponent_reward"], out["opponent_success"]
 
     def _other_side(self, moves: np.ndarray, rows_per_game: int) -> np.ndarray:

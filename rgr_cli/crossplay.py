@@ -3,6 +3,7 @@ side included, on the same seeded test episodes."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Callable, Sequence
@@ -12,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from .config import METHOD_LABELS, Scenario
-from .model import frozen_policy, load_for_eval, make_env
-from .rollout import greedy_policy, model_policy, run_episodes
+from .evaluation import evaluate
+from .model import frozen_policy
 from .runs import PolicyRef
-from .stats import Summary, summarize
+from .stats import Summary
 from .tables import _markdown, fmt_sr, write_records
 
 
@@ -58,27 +59,19 @@ def cross_play(
 ) -> list[Cell]:
     """Play ``episodes`` test episodes of every team player against every opponent player on ``scenario``.
 
-    Every pair sees the same seeded initial states. A team policy acts as ``deterministic`` says; an opponent
-    policy is frozen inside the env (:class:`sb3_rgr.FrozenPolicy`, deterministic). SR is the team's."""
-    n_envs = max(1, min(n_envs, episodes))
+    Every pair sees the same seeded initial states (:func:`~rgr_cli.evaluation.evaluate` per opponent player). A
+    team policy acts as ``deterministic`` says; an opponent policy is frozen inside the env
+    (:class:`sb3_rgr.FrozenPolicy`, deterministic). SR is the team's."""
+    refs = [dataclasses.replace(t.ref, label=t.label) for t in team if t.ref is not None]
+    references = ["greedy"] if any(t.ref is None for t in team) else []
     cells = []
-    for t in team:
-        for o in opponents:
-            opponent_policy = None if o.ref is None else frozen_policy(o.ref.model_path, device)
-            env = make_env(task, scenario, n_envs, seed, max_cycles, opponent_policy=opponent_policy)
-            if t.ref is None:
-                act, method = greedy_policy(task), "greedy"
-            else:
-                act, method = model_policy(load_for_eval(t.ref.model_path, env, device), deterministic), t.ref.method
-            result = run_episodes(env, act, episodes, scenario.n_agents)
-            env.close()
-            summary = summarize(t.label, method, task, str(scenario), result.returns, result.lengths,
-                                result.successes, trained_on=str(t.ref.trained_on) if t.ref else "",
-                                **result.outcome_kwargs())
-            cell = Cell(t.label, o.label, summary)
-            cells.append(cell)
-            if on_result is not None:
-                on_result(cell)
+    for o in opponents:
+        opponent_policy = None if o.ref is None else frozen_policy(o.ref.model_path, device)
+        report = None if on_result is None else (lambda s, o=o: on_result(Cell(s.policy, o.label, s)))
+        summaries = evaluate(task, [scenario], refs, references, episodes, n_envs, seed, max_cycles,
+                             deterministic=deterministic, device=device, on_result=report,
+                             opponent_policy=opponent_policy)
+        cells += [Cell(s.policy, o.label, s) for s in summaries]
     return cells
 
 
