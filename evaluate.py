@@ -65,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     base = Scenario(args.agents or trained.n_agents, args.opponents or trained.n_opponents)
     scenarios = parse_scenarios(args.scenarios) or (generalization_scenarios(base) if args.generalize else [base])
     max_cycles = args.max_cycles or (policies[0].max_cycles if policies else 50)
+    # The games' arena and sensing: the options', else the first policy's; each policy adds its own observation's.
+    recorded = policies[0].env_options if policies else {}
+    arena = {name: value for name in ("density", "sensing_range")
+             if (value := getattr(args, name) if getattr(args, name) is not None else recorded.get(name)) is not None}
     device = resolve_device(args.device)
     out_dir = Path(args.out_dir) if args.out_dir else (
         (policies[0].run_dir / runs.EVAL) if policies and policies[0].run_dir else runs.RUNS_ROOT / runs.EVAL
@@ -79,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{task} {scenario}: cross-play, {args.episodes} episodes per pair", flush=True)
             block = cross_play(
                 task, scenario, players(policies, named, True), players(policies, named, False), args.episodes,
-                args.n_envs, args.seed, max_cycles, deterministic=args.deterministic, device=device,
+                args.n_envs, args.seed, max_cycles, deterministic=args.deterministic, device=device, env_options=arena,
                 on_result=lambda c: print(f"  {c.team} v {c.opponent}: SR {c.summary.sr:.1f}%  caught "
                                           f"{c.summary.catch_rate:.1f}%", flush=True),
             )
@@ -96,8 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         summaries = evaluate(
             task, scenarios, policies, references, args.episodes, args.n_envs, args.seed, max_cycles,
             deterministic=args.deterministic, device=device, learner=learner, opponent_policy=opponents,
-            on_result=lambda s: print(f"  {s.scenario} {s.policy}: SR {s.sr:.1f}%  EL {s.el:.1f}  MR {s.mr:.2f}",
-                                      flush=True),
+            env_options=arena,
+            on_result=lambda s: print(f"  {s.scenario} {s.policy}: SR {s.sr:.1f}%  caught {s.catch_rate:.1f}%  EL "
+                                      f"{s.el:.1f}  MR {s.mr:.2f}", flush=True),
         )
         side = "" if learner is None else f", {learner} (SR: games the {learner} win)"
         if args.opponent_policy is not None:
@@ -114,17 +119,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
 
     if args.render:
-        def env_for_gif():
-            return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner, opponent_policy=opponents)
+        def env_for_gif(policy=None):
+            own = policy.env_options if policy is not None else {}
+            return make_env(task, scenarios[0], 1, args.seed, max_cycles, learner=learner, opponent_policy=opponents,
+                            **{**own, **arena})
 
         teams = [(p.label if learner is None else f"{p.label} {learner}",
-                  model_policy(load_for_eval(p.model_path, env_for_gif(), device), args.deterministic))
+                  model_policy(load_for_eval(p.model_path, env_for_gif(p), device), args.deterministic))
                  for p in policies]
         if args.references or not teams:
             teams.append((METHOD_LABELS["greedy"], greedy_policy(task)) if learner is None
                          else (METHOD_LABELS["scripted"], scripted_rule()))
         against = "" if args.opponent_policy is None else f" · against {Path(args.opponent_policy).name}"
-        gif = record_episode_gif(env_for_gif, teams, args.render, note=f"seed {args.seed}{against}")
+        first = policies[0] if policies else None
+        gif = record_episode_gif(lambda: env_for_gif(first), teams, args.render, note=f"seed {args.seed}{against}")
         print(f"GIF of {' | '.join(label for label, _ in teams)} on {scenarios[0]} (seed {args.seed}): {gif}")
 
     if args.plot:

@@ -10,6 +10,22 @@ import math
 from dataclasses import dataclass
 
 REWARD_MODES = ("team", "individual")
+REFERENCE_ARENA = (2.0, 7, 50)
+"""Predator-prey 5v2's arena half-size, entity count and episode limit: the density that ``density`` is relative to."""
+
+
+def density_arena(n_agents: int, n_opponents: int, density: float, max_cycles: int = REFERENCE_ARENA[2]
+                  ) -> tuple[float, int]:
+    """The arena half-size and episode limit at ``density`` times 5v2's entities per unit of area.
+
+    ``a = 2 sqrt((N + M) / (7 density))``; the limit grows with the arena's side, ``int(max_cycles * a / 2)``
+    (``int(25 a)`` for the default 50), so that crossing the arena takes the same share of an episode.
+    """
+    if isinstance(density, bool) or not isinstance(density, (int, float)) or not math.isfinite(density) or density <= 0:
+        raise ValueError(f"density must be a number > 0, got {density!r}")
+    half, entities, limit = REFERENCE_ARENA
+    a = half * math.sqrt((n_agents + n_opponents) / (entities * density))
+    return a, max(1, int(max_cycles * a / half))
 
 
 @dataclass(frozen=True)
@@ -57,19 +73,28 @@ class TaskConfig:
     """Individual shaping: scale of the potential ``phi`` (per unit of distance)."""
     shaping_gamma: float = 0.99
     """Individual shaping: the discount in ``gamma * phi(s') - phi(s)``; set it to the learner's gamma."""
+    sensing_range: float | None = None
+    """Entities farther than this from an observer are out of its observation (mask 0, row zero), as beyond a
+    robot's sensors; a teammate out of range is also out of its communication (``None``: every entity is seen)."""
+    wall_view: float | None = None
+    """The self row gains four columns: the distances to the west, east, south and north walls, each clipped at
+    this, so that a policy can know where the walls are without reading its position in the world (``None``: the
+    self row is position and velocity)."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARD_MODES:
             raise ValueError(f"reward must be one of {REWARD_MODES}, got {self.reward!r}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if value is None and f.type.endswith("| None"):
+                continue
             if f.type == "str":
                 continue
             if f.type == "bool":
                 if not isinstance(value, bool):
                     raise ValueError(f"{f.name} must be True or False, got {value!r}")
                 continue
-            if f.type == "int":
+            if f.type.startswith("int"):
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise ValueError(f"{f.name} must be an integer, got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -89,6 +114,9 @@ class TaskConfig:
             raise ValueError(f"shaping_gamma must be in [0, 1], got {self.shaping_gamma!r}")
         if not 0 <= self.damping < 1:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
+        for name in ("sensing_range", "wall_view"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0 or None, got {getattr(self, name)!r}")
         if max(self.agent_size, self.opponent_size) >= self.arena_half_size:
             raise ValueError("entity sizes must be smaller than arena_half_size")
 

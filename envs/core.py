@@ -231,7 +231,8 @@ class BatchedTask:
         """Entity observations of every agent of the given environments, rows team-contiguous.
 
         :return: the layout's keys, each ``(len(envs) * N, ...)`` float32; entity rows carry the columns of
-            :mod:`sb3_rgr.layout` (``entity_dim`` of them). Every array is new: callers may keep them.
+            :mod:`sb3_rgr.layout` (``entity_dim`` of them); with a sensing range, the teammates and opponents beyond
+            it are masked out (rows zero). Every array is new: callers may keep them.
         """
         f32 = np.float32
         E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
@@ -248,14 +249,20 @@ class BatchedTask:
             opponents[:, layout.ENTITY_DIM:] = self._entity_extras(self.opp_pos[envs]).reshape(E * M, -1).take(
                 self._opp_rows[: E * N * M], axis=0)
         mask = np.repeat(self.alive[envs].astype(f32), N, axis=0)  # (E * N, M)
+        allies_mask = np.ones((E * N, N - 1), dtype=f32)
+        if self.config.sensing_range is not None:
+            allies_mask = self._in_range(allies, allies_mask)
+            allies[allies_mask.reshape(-1) == 0] = 0.0
+            mask = self._in_range(opponents, mask)
         dead = np.flatnonzero(mask == 0)
         if dead.size:
             opponents[dead] = 0.0
+        self._wall_columns(own, self.agent_pos[envs])
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
             layout.SELF: own,
             layout.ALLIES: allies.reshape(E * N, N - 1, self.entity_dim),
-            layout.ALLIES_MASK: np.ones((E * N, N - 1), dtype=f32),
+            layout.ALLIES_MASK: allies_mask,
             layout.OPPONENTS: opponents.reshape(E * N, M, self.entity_dim),
             layout.OPPONENTS_MASK: mask,
             layout.TEAM: np.repeat(team, N, axis=0),
@@ -265,9 +272,9 @@ class BatchedTask:
         """Entity observations of every opponent of the given environments, from the opponents' side.
 
         The layout of :meth:`observe` with the roles swapped: ``self`` is the opponent's own state, ``allies`` its
-        fellow opponents (``allies_mask`` 0 and the row zero for a removed one), ``opponents`` the agents (always
-        present, mask 1); entity columns are those the agents see (task extras included). A removed opponent's
-        own row is all zero, masks included: it sees nothing. ``team`` is the game's ``(episode key, step)``,
+        fellow opponents (``allies_mask`` 0 and the row zero for a removed one), ``opponents`` the agents (mask 1,
+        0 beyond the sensing range); entity columns are those the agents see (task extras included). A removed
+        opponent's own row is all zero, masks included: it sees nothing. ``team`` is the game's ``(episode key, step)``,
         the same as the agents' and kept for removed opponents, so that the side's rows still group by game.
 
         :return: the layout's keys, each ``(len(envs) * M, ...)`` float32, rows opponent-contiguous per game
@@ -288,20 +295,25 @@ class BatchedTask:
                 agent_rows, axis=0)
         alive = self.alive[envs]  # (E, M)
         mate_mask = (alive[:, self._mate_idx] & alive[:, :, None]).astype(f32).reshape(E * M, M - 1)
-        mates[mate_mask.reshape(-1) == 0] = 0.0
         observer = alive.reshape(E * M)
+        agents_mask = np.repeat(observer.astype(f32)[:, None], N, axis=1)
+        if self.config.sensing_range is not None:
+            mate_mask = self._in_range(mates, mate_mask)
+            agents_mask = self._in_range(agents, agents_mask)
+        mates[mate_mask.reshape(-1) == 0] = 0.0
+        agents[agents_mask.reshape(-1) == 0] = 0.0
         agents = agents.reshape(E * M, N, self.entity_dim)
+        self._wall_columns(own, self.opp_pos[envs])
         removed = np.flatnonzero(~observer)
         if removed.size:
             own[removed] = 0.0
-            agents[removed] = 0.0
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
             layout.SELF: own,
             layout.ALLIES: mates.reshape(E * M, M - 1, self.entity_dim),
             layout.ALLIES_MASK: mate_mask,
             layout.OPPONENTS: agents,
-            layout.OPPONENTS_MASK: np.repeat(observer.astype(f32)[:, None], N, axis=1),
+            layout.OPPONENTS_MASK: agents_mask,
             layout.TEAM: np.repeat(team, M, axis=0),
         }
 
@@ -322,10 +334,27 @@ class BatchedTask:
         rel -= np.repeat(np.ascontiguousarray(observers[:, :2]).view(np.complex64)[:, 0], k)
         return layout.fill_distances(table)
 
+    def _in_range(self, table: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``mask`` ``(R, K)`` with the entities of the entity rows ``table`` ``(R * K, F_e)`` farther than the
+        sensing range set to 0 (the caller zeroes their rows)."""
+        seen = table[:, layout.DIST].reshape(mask.shape) <= self.config.sensing_range
+        return mask * seen
+
+    def _wall_columns(self, own: np.ndarray, world_pos: np.ndarray) -> None:
+        """Write the self rows' wall columns (:attr:`~envs.config.TaskConfig.wall_view`) from the observers' world
+        positions ``(E, K, 2)``: the distances to the west, east, south and north walls, clipped at ``wall_view``."""
+        clip = self.config.wall_view
+        if clip is None:
+            return
+        a = self.config.arena_half_size
+        pos = world_pos.reshape(-1, 2)
+        walls = np.stack([pos[:, 0] + a, a - pos[:, 0], pos[:, 1] + a, a - pos[:, 1]], axis=1)
+        own[:, 4:8] = np.minimum(walls, clip)
+
     @property
     def self_dim(self) -> int:
-        """Columns of the self row: position and velocity."""
-        return 4
+        """Columns of the self row: position and velocity, then the four wall distances with ``wall_view``."""
+        return 4 if self.config.wall_view is None else 8
 
     @property
     def entity_dim(self) -> int:

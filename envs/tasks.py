@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .config import DefenderAttackerConfig, PredatorPreyConfig, TaskConfig
+from .config import DefenderAttackerConfig, PredatorPreyConfig, TaskConfig, density_arena
 from .core import BatchedTask
 from .defender_attacker import DefenderAttackerTask
 from .predator_prey import PredatorPreyTask
@@ -63,11 +63,26 @@ def get_task(name: str) -> TaskSpec:
     return TASKS[key]
 
 
-def make_config(task: str, n_agents: int | None = None, n_opponents: int | None = None, **options) -> TaskConfig:
-    """Validated config of ``task``; ``None`` sizes take the task's defaults."""
+def make_config(task: str, n_agents: int | None = None, n_opponents: int | None = None,
+                density: float | None = None, **options) -> TaskConfig:
+    """Validated config of ``task``; ``None`` sizes take the task's defaults.
+
+    :param density: predator-prey only: entities per unit of area relative to 5v2's; the arena grows with the teams
+        and the episode limit with its side (:func:`~envs.config.density_arena`, ``max_cycles`` the limit at 5v2's
+        arena), so ``arena_half_size`` is not given with it (``None``: the options' arena)
+    """
     spec = get_task(task)
     if n_agents is not None:
         options["n_agents"] = n_agents
     if n_opponents is not None:
         options["n_opponents"] = n_opponents
+    if density is not None:
+        if spec.config_cls is not PredatorPreyConfig:
+            raise ValueError(f"density is a predator-prey option: {spec.name}'s base and spawn ring do not scale")
+        if "arena_half_size" in options:
+            raise ValueError("give density or arena_half_size, not both: density sets the arena")
+        cls = spec.config_cls
+        n, m = options.get("n_agents", cls.n_agents), options.get("n_opponents", cls.n_opponents)
+        options["arena_half_size"], options["max_cycles"] = density_arena(
+            n, m, density, options.get("max_cycles", cls.max_cycles))
     return spec.config_cls.from_options(**options)

@@ -116,7 +116,7 @@ class RunOptions:
     init_from: str | None = None
     """A model .zip or run folder whose weights the first trained stage starts from (fresh optimiser)."""
     checkpoint_every: int = 10
-    """Write a checkpoint every this many updates (and at the end of every stage)."""
+    """Checkpoint every this many updates and after a stage."""
     keep_checkpoints: int = 3
     """Checkpoints kept on disk."""
     eval_episodes: int = 1000
@@ -132,7 +132,7 @@ class TaskOptions:
     task: Task = "predator-prey"
     """The adversarial task."""
     agents: int | None = None
-    """Team size of a single-stage run (None: 5 predators / 2 defenders)."""
+    """Team size, single stage (None: 5 predators / 2 defenders)."""
     opponents: int | None = None
     """Opponents, single stage (None: 2 prey / 3 attackers)."""
     method: Method = "cpf-rgr"
@@ -146,7 +146,13 @@ class TaskOptions:
     reward: Reward | None = None
     """Training reward: individual (per-agent credit) or team (None: individual on predator-prey, else team)."""
     max_cycles: int = _TUNED.max_cycles
-    """Episode limit in steps."""
+    """Episode limit in steps (--density: in 5v2's arena)."""
+    density: float | None = None
+    """Entities per area vs 5v2's: arenas grow with teams."""
+    frame: Literal["world", "local"] = _TUNED.frame
+    """world: reads its position; local: wall distances."""
+    sensing_range: float | None = _TUNED.sensing_range
+    """Farther entities are out of view and communication."""
 
 
 @dataclass
@@ -230,7 +236,7 @@ class CurriculumOptions:
     stage_until_success: float | None = None
     """End a stage once the rolling success rate of 100 episodes reaches this fraction."""
     start_stage: int = 1
-    """Begin at this stage (1-based); --init-from is the result of the ones before."""
+    """Begin at this stage (1-based; --init-from: the rest)."""
     rank_scenarios: str = ""
     """Single-stage mixed sizes: one scenario per --workers process, the run's own first."""
 
@@ -250,7 +256,7 @@ class LoggingOptions:
     wandb_group: str | None = None
     """W&B group (default: the run name)."""
     gif_every: int = 100
-    """With --track: log an episode GIF every this many updates (0: never)."""
+    """With --track: a GIF every this many updates (0: never)."""
 
 
 GROUPS: dict[str, type] = {
@@ -321,7 +327,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "reward", "critic", "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps",
     "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates", "learn", "opponent_policy",
-    "self_play",
+    "self_play", "density", "frame", "sensing_range",
 )
 
 REMOVED_OPTIONS: dict[str, object] = {"clock": False, "shaping_gamma": None, "critic_view": "policy"}
@@ -618,6 +624,34 @@ def validate_train(args: TrainArgs) -> None:
     if args.comm_range is not None:
         _finite("comm-range", args.comm_range)
         _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")
+    validate_arena(args.task, args.density, args.sensing_range)
+
+
+def settings_of(args: TrainArgs) -> recipes.Settings:
+    """The recipe settings of a run: the library's :class:`~sb3_rgr.recipes.Settings` read from its options (which
+    take their defaults from :data:`~sb3_rgr.recipes.TUNED`)."""
+    return recipes.Settings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)})
+
+
+def env_options(args: TrainArgs) -> dict:
+    """The task options of a run's games beside the scenario, limit and reward (``make_env``'s ``options``):
+    ``--density`` and the observation's options (:func:`sb3_rgr.recipes.env_options`)."""
+    options = recipes.env_options(settings_of(args))
+    if args.density is not None:
+        options["density"] = args.density
+    return options
+
+
+def validate_arena(task: str, density: float | None, sensing_range: float | None) -> None:
+    """Raise :class:`CLIError` for a bad ``--density`` or ``--sensing-range``."""
+    if density is not None:
+        _finite("density", density)
+        _require(density > 0, f"--density must be > 0, got {density}")
+        _require(task == "predator-prey", f"--density is a predator-prey option ({task}'s base and spawn ring do not "
+                                          "scale with the arena)")
+    if sensing_range is not None:
+        _finite("sensing-range", sensing_range)
+        _require(sensing_range > 0, f"--sensing-range must be > 0, got {sensing_range}")
 
 
 @dataclass
@@ -661,7 +695,12 @@ class EvalEpisodes:
     deterministic: bool = True
     """Take the most likely action (--no-deterministic samples from the policy)."""
     max_cycles: int | None = None
-    """Episode limit (None: the run's)."""
+    """Episode limit (None: the run's; with a density, the limit in 5v2's arena)."""
+    density: float | None = None
+    """Predator-prey: entities per unit of area relative to 5v2's, the arena growing with the teams (None: the
+    run's)."""
+    sensing_range: float | None = None
+    """Entities farther than this are out of every agent's observation (None: the run's)."""
     device: Literal["auto", "cpu", "cuda"] = "cpu"
     """Torch device of the policies."""
     torch_threads: int = 1
@@ -712,6 +751,7 @@ def validate_eval(args: EvalArgs) -> None:
         value = getattr(args, name)
         _require(value is None or value >= 1, f"--{name.replace('_', '-')} must be >= 1, got {value}")
     parse_scenarios(args.scenarios)
+    validate_arena("predator-prey" if args.task == "auto" else args.task, args.density, args.sensing_range)
     _require(bool(args.runs) or args.task != "auto",
              "give a run directory or model file, or --task for the reference teams alone")
     _require(not args.plot or bool(args.runs), "--plot needs at least one run directory")

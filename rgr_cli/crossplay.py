@@ -56,12 +56,14 @@ def cross_play(
     deterministic: bool = True,
     device: str = "cpu",
     on_result: Callable[[Cell], None] | None = None,
+    env_options: dict | None = None,
 ) -> list[Cell]:
     """Play ``episodes`` test episodes of every team player against every opponent player on ``scenario``.
 
     Every pair sees the same seeded initial states (:func:`~rgr_cli.evaluation.evaluate` per opponent player). A
     team policy acts as ``deterministic`` says; an opponent policy is frozen inside the env
-    (:class:`sb3_rgr.FrozenPolicy`, deterministic). SR is the team's."""
+    (:class:`sb3_rgr.FrozenPolicy`, deterministic). SR is the team's. ``env_options``: the games' task options
+    beyond the scenario (:func:`~rgr_cli.evaluation.evaluate`)."""
     refs = [dataclasses.replace(t.ref, label=t.label) for t in team if t.ref is not None]
     references = ["greedy"] if any(t.ref is None for t in team) else []
     cells = []
@@ -70,7 +72,7 @@ def cross_play(
         report = None if on_result is None else (lambda s, o=o: on_result(Cell(s.policy, o.label, s)))
         summaries = evaluate(task, [scenario], refs, references, episodes, n_envs, seed, max_cycles,
                              deterministic=deterministic, device=device, on_result=report,
-                             opponent_policy=opponent_policy)
+                             opponent_policy=opponent_policy, env_options=env_options)
         cells += [Cell(s.policy, o.label, s) for s in summaries]
     return cells
 

@@ -39,12 +39,14 @@ def evaluate(
     on_result: Callable[[Summary], None] | None = None,
     learner: str | None = None,
     opponent_policy=None,
+    env_options: dict | None = None,
 ) -> list[Summary]:
     """Play ``episodes`` test episodes of every policy and reference team on every scenario.
 
     All policies see the same seeded episodes of a scenario (same initial states for the same seed). With
     ``learner`` the opponents' side, the policies and references play that side (its SR is its own wins) against
-    ``opponent_policy`` (``None``: the team's greedy pursuit).
+    ``opponent_policy`` (``None``: the team's greedy pursuit). ``env_options`` (the arena's density, the sensing
+    range) hold for every game; a policy's own observation options (:attr:`PolicyRef.env_options`) fill in the rest.
     """
     from sb3_rgr import layout
 
@@ -53,7 +55,9 @@ def evaluate(
     for scenario in scenarios:
         entries = [(p.label, p.method, p) for p in policies] + [(METHOD_LABELS[r], r, None) for r in references]
         for label, method, ref in entries:
-            env = make_env(task, scenario, n_envs, seed, max_cycles, learner=learner, opponent_policy=opponent_policy)
+            options = {**(ref.env_options if ref is not None else {}), **(env_options or {})}
+            env = make_env(task, scenario, n_envs, seed, max_cycles, learner=learner, opponent_policy=opponent_policy,
+                           **options)
             if ref is not None:
                 act = model_policy(load_for_eval(ref.model_path, env, device), deterministic)
             elif method == "greedy":

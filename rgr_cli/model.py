@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from sb3_rgr import recipes
@@ -14,6 +13,7 @@ from .config import (
     learner_scenario,
     parse_opponent_pool,
     parse_scenarios,
+    settings_of,
     stage_mixes,
     stages_of,
 )
@@ -25,7 +25,7 @@ EPISODE_WINDOW = recipes.EPISODE_WINDOW
 
 def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: int, backend: str = "native",
              render_mode: str | None = None, reward: str = "team", gamma: float = 0.99, learner: str | None = None,
-             opponent_policy=None):
+             opponent_policy=None, **options):
     """The VecEnv of ``n_envs`` games of ``scenario`` (team v opponents), one row per agent of the side
     ``learner`` (``None``: the team), wrapped in VecMonitor.
 
@@ -33,6 +33,8 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
     :param gamma: the discount of the individual mode's potential-based shaping (the learner's)
     :param learner: the side of the rows (``envs.make_vec_env``)
     :param opponent_policy: plays the other side (``None``: its scripted rule)
+    :param options: further task options (:func:`~rgr_cli.config.env_options`: the arena's density, the
+        observation's options)
     """
     import envs
 
@@ -40,7 +42,7 @@ def make_env(task: str, scenario: Scenario, n_envs: int, seed: int, max_cycles: 
         return envs.make_vec_env(
             task, n_envs, n_agents=scenario.n_agents, n_opponents=scenario.n_opponents, seed=seed,
             backend=backend, render_mode=render_mode, max_cycles=max_cycles, reward=reward, shaping_gamma=gamma,
-            learner=learner, opponent_policy=opponent_policy,
+            learner=learner, opponent_policy=opponent_policy, **options,
         )
     except ValueError as exc:
         raise CLIError(f"cannot build {task} {scenario}: {exc}") from None
@@ -83,12 +85,6 @@ def side_kwargs(args: TrainArgs, seed: int = 0) -> dict:
 
 
 POLICIES = recipes.POLICIES
-
-
-def settings_of(args: TrainArgs) -> recipes.Settings:
-    """The recipe settings of a run: the library's :class:`~sb3_rgr.recipes.Settings` read from its options (which
-    take their defaults from :data:`~sb3_rgr.recipes.TUNED`)."""
-    return recipes.Settings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)})
 
 
 SLOT_KWARGS = ("ally_slots", "opponent_slots", "critic_ally_slots", "critic_opponent_slots")

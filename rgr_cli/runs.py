@@ -12,13 +12,13 @@ import inspect
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sb3_rgr import recipes
 
-from .config import METHOD_LABELS, Scenario, TrainArgs, args_from_record, stages_of
+from .config import METHOD_LABELS, Scenario, TrainArgs, args_from_record, env_options, stages_of
 from .errors import CLIError
 
 if TYPE_CHECKING:
@@ -93,6 +93,9 @@ class PolicyRef:
     run_dir: Path | None
     side: str | None = None
     """The side it plays (``None``: the task's team)."""
+    env_options: dict = field(default_factory=dict)
+    """The task options of its training games beside the scenario (:func:`~rgr_cli.model.env_options`): the density
+    and the observation's options, which a game it plays must give (the wall distances of the local frame)."""
 
     @property
     def plays_team(self) -> bool:
@@ -224,7 +227,8 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
             raise CLIError(f"{path} was trained on {args.task}, not {task}")
         model, trained_on = _run_model(path, args)
         found = _method_of(model, method)
-        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path, args.learn)
+        return PolicyRef(METHOD_LABELS[found], found, model, args.task, trained_on, args.max_cycles, path, args.learn,
+                         env_options(args))
     if not path.is_file():
         raise CLIError(f"no such run folder or model file: {target}")
     try:
@@ -236,14 +240,14 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         state = read_trainer_state(path)
     except CheckpointError:
         state = None
-    side = None
+    side, options = None, {}
     if state is not None:
         run_task, trained_on = state["task"], Scenario.parse(state["scenario"])
         try:
             recorded = args_from_record(state.get("args", {}))
         except CLIError as exc:
             raise CLIError(f"{path}: {exc}") from None
-        max_cycles, side = recorded.max_cycles, recorded.learn
+        max_cycles, side, options = recorded.max_cycles, recorded.learn, env_options(recorded)
         if task not in ("auto", run_task):
             raise CLIError(f"{path} was trained on {run_task}, not {task}")
     else:
@@ -260,7 +264,10 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         run_task, max_cycles = (saved_task if task == "auto" else task), 50
         from sb3_rgr import layout
 
-        trained_on = Scenario(*layout.check_space(info.get("observation_space")))
+        space = info.get("observation_space")
+        trained_on = Scenario(*layout.check_space(space))
+        if space[layout.SELF].shape[0] == 8:  # the wall distances of the local frame follow the position and velocity
+            options = {"wall_view": recipes.WALL_VIEW}
         if side not in (None, recipes.SIDES[run_task][0]):  # the space is the opponents' own: M agents, N opponents
             trained_on = Scenario(trained_on.n_opponents, trained_on.n_agents)
-    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None, side)
+    return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None, side, options)

@@ -116,7 +116,7 @@ def evaluate_self_play(args: TrainArgs, run_dir: Path, plan: list[Phase], name: 
     ``--eval-episodes 0``)."""
     if not args.eval_episodes:
         return
-    from .config import stages_of
+    from .config import env_options, stages_of
     from .crossplay import Player, cell_records, cross_play, cross_play_tables, players, write_cross_play
     from .model import resolve_device
     from .training import TEST_SEED
@@ -129,7 +129,7 @@ def evaluate_self_play(args: TrainArgs, run_dir: Path, plan: list[Phase], name: 
     team: list[Player] = players(refs, labels, True)
     opponents: list[Player] = players(refs, labels, False)
     cells = cross_play(args.task, scenario, team, opponents, args.eval_episodes, args.eval_envs, TEST_SEED,
-                       args.max_cycles, device=resolve_device(args.device))
+                       args.max_cycles, device=resolve_device(args.device), env_options=env_options(args))
     table = cross_play_tables(cells, f"{args.task} {scenario}: self-play, the {team_side} in rows, "
                               f"{args.eval_episodes} test episodes per pair")
     paths = write_cross_play(cells, run_dir / runs.EVAL, table)

@@ -31,6 +31,11 @@ def fmt_el(s: Summary) -> str:
     return _pm(s.el, s.el_ci, 1)
 
 
+def fmt_caught(s: Summary) -> str:
+    """The catch rate (opponents removed per opponent) with its 95% interval, ``n/a`` where it was not counted."""
+    return "n/a" if math.isnan(s.catch_rate) else _pm(s.catch_rate, s.catch_ci, 1)
+
+
 def fmt_sr(s: Summary) -> str:
     if math.isnan(s.sr):
         return "n/a"
@@ -51,17 +56,18 @@ def _scenario_key(text: str) -> tuple[int, int]:
 
 
 def results_table(summaries: Sequence[Summary], title: str | None = None) -> str:
-    """Table I / II: per scenario, one row per policy with MR, SR (%) and EL; 95% intervals beside them."""
+    """Table I / II: per scenario, one row per policy with MR, SR (%), the catch rate (%) and EL; 95% intervals
+    beside them."""
     rows = []
     for scenario in sorted({s.scenario for s in summaries}, key=_scenario_key):
         first = True
         for s in (s for s in summaries if s.scenario == scenario):
             n, m = _scenario_key(scenario)
-            rows.append([f"N^a={n}, N^o={m}" if first else "", s.policy, fmt_mr(s), fmt_sr(s), fmt_el(s),
-                         str(s.episodes)])
+            rows.append([f"N^a={n}, N^o={m}" if first else "", s.policy, fmt_mr(s), fmt_sr(s), fmt_caught(s),
+                         fmt_el(s), str(s.episodes)])
             first = False
-    header = ["Scenario", "Method", "Mean Reward (MR)", "Success Rate % (SR) [95% CI]", "Episode Length (EL)",
-              "Episodes"]
+    header = ["Scenario", "Method", "Mean Reward (MR)", "Success Rate % (SR) [95% CI]", "Caught %",
+              "Episode Length (EL)", "Episodes"]
     table = _markdown(header, rows)
     return f"{title}\n\n{table}" if title else table
 
@@ -73,7 +79,7 @@ def generalization_table(summaries: Sequence[Summary], title: str | None = None)
     header = ["Test scenario"]
     for p in policies:
         suffix = f" (trained {trained[p]})" if trained[p] else ""
-        header += [f"{p}{suffix} SR %", f"{p} MR", f"{p} EL"]
+        header += [f"{p}{suffix} SR %", f"{p} caught %", f"{p} MR", f"{p} EL"]
     index = {(s.scenario, s.policy): s for s in summaries}
     rows = []
     for scenario in sorted({s.scenario for s in summaries}, key=_scenario_key):
@@ -81,7 +87,7 @@ def generalization_table(summaries: Sequence[Summary], title: str | None = None)
         row = [f"{n} vs. {m}"]
         for p in policies:
             s = index.get((scenario, p))
-            row += [fmt_sr(s), fmt_mr(s), fmt_el(s)] if s else ["", "", ""]
+            row += [fmt_sr(s), fmt_caught(s), fmt_mr(s), fmt_el(s)] if s else ["", "", "", ""]
         rows.append(row)
     table = _markdown(header, rows)
     return f"{title}\n\n{table}" if title else table

@@ -28,6 +28,7 @@ from .config import (
     METHOD_LABELS,
     Scenario,
     TrainArgs,
+    env_options,
     init_model_path,
     learner_scenario,
     learning_rate_at,
@@ -239,7 +240,7 @@ class Trainer:
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
         mine = rank_scenario(args, s, self.rank)
         env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=args.gamma, **side_kwargs(args, seed))
+                       gamma=args.gamma, **side_kwargs(args, seed), **env_options(args))
         if resuming:
             from sb3_rgr import RGRPPO
 
@@ -370,7 +371,7 @@ class Trainer:
         note = f"update {self.state.updates} · {self.state.steps:,} env steps"
         record_episode_gif(
             lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles,
-                             **side_kwargs(args)),
+                             **side_kwargs(args), **env_options(args)),
             [(METHOD_LABELS[args.method], model_policy(model))], path, note=note,
         )
         self.tracker.log_gif(path, self.state.steps, caption=f"{METHOD_LABELS[args.method]} {scenario}, {note}")

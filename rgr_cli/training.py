@@ -81,7 +81,7 @@ def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
     if not args.eval_episodes:
         return []
     from . import runs
-    from .config import team_learns
+    from .config import env_options, team_learns
     from .evaluation import OPPONENT_REFERENCES, REFERENCES, evaluate
     from .model import resolve_device, side_kwargs
     from .tables import results_table, write_results
@@ -93,6 +93,7 @@ def evaluate_after_training(args: TrainArgs, run_dir: Path) -> list[Summary]:
     summaries = evaluate(
         args.task, [policy.trained_on], [policy], references, args.eval_episodes, args.eval_envs,
         seed=TEST_SEED, max_cycles=args.max_cycles, device=resolve_device(args.device), **side_kwargs(args),
+        env_options=env_options(args),
     )
     side = "" if team_learns(args) else f", {args.learn} learning (SR: games the {args.learn} win)"
     if args.opponent_policy is not None:

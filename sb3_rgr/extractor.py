@@ -101,6 +101,10 @@ class RGRExtractor(BaseFeaturesExtractor):
     :param landmarks: build the landmark branch (``None``: when the observation space has a landmark table)
     :param nearest_landmarks: locality: each agent attends to only its this many nearest present landmarks
         (``None``: all of them)
+    :param self_position: the agent encoder reads the self row's world position ``self[:2]``; ``False``: only the
+        columns after it (velocity, and the wall distances of an env with ``wall_view``), so that nothing the
+        policy reads depends on where the arena's origin is or how big it is (the position still places the
+        agents for ``comm_range``)
     """
 
     def __init__(
@@ -118,6 +122,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         nearest_opponents: int | None = None,
         landmarks: bool | None = None,
         nearest_landmarks: int | None = None,
+        self_position: bool = True,
     ):
         layout.check_space(observation_space)
         if nearest_allies is not None and nearest_allies < 0:
@@ -141,7 +146,10 @@ class RGRExtractor(BaseFeaturesExtractor):
         self.opponent_graph = opponent_graph
         self.landmarks = layout.landmark_count(observation_space) > 0 if landmarks is None else landmarks
 
-        self.agent_graph = AgentGraphReasoning(self_dim, entity_dim, hidden_dim)
+        self.self_position = self_position
+        if not self_position and self_dim <= 2:
+            raise ValueError(f"self_position=False leaves nothing of a self row of {self_dim} columns to read")
+        self.agent_graph = AgentGraphReasoning(self_dim if self_position else self_dim - 2, entity_dim, hidden_dim)
         if opponent_graph:
             self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim, residual=relation_residual)
             self.predictor = StatePredictor(hidden_dim)
@@ -224,7 +232,7 @@ class RGRExtractor(BaseFeaturesExtractor):
             # The communication graph: each agent hears its nearest present teammates (ally-table columns).
             heard_mask = th.zeros_like(heard_mask).scatter(1, ally_slots, allies_mask)
 
-        h_a = self.agent_graph(self_obs, opponents, opponents_mask)
+        h_a = self.agent_graph(self_obs if self.self_position else self_obs[:, 2:], opponents, opponents_mask)
         predictions = None
         if self.opponent_graph:
             agents = th.cat([self_as_entity(self_obs, self.entity_dim)[:, None], allies], dim=1)

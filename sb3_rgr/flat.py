@@ -41,10 +41,12 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
     :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
     :param opponent_slots: opponent slots (``None``: the space's ``M``)
     :param landmark_slots: landmark slots (``None``: the space's ``L``, 0 without a landmark table)
+    :param self_position: the vector starts with the whole self row; ``False``: without its world position
+        ``self[:2]`` (:class:`~sb3_rgr.extractor.RGRExtractor`)
     """
 
     def __init__(self, observation_space: spaces.Dict, ally_slots: int | None = None,
-                 opponent_slots: int | None = None, landmark_slots: int | None = None):
+                 opponent_slots: int | None = None, landmark_slots: int | None = None, self_position: bool = True):
         n_agents, n_opponents = layout.check_space(observation_space)
         self.ally_slots = n_agents - 1 if ally_slots is None else ally_slots
         self.opponent_slots = n_opponents if opponent_slots is None else opponent_slots
@@ -52,7 +54,10 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         if self.ally_slots < 0 or self.opponent_slots < 1 or self.landmark_slots < 0:
             raise ValueError(f"need ally_slots >= 0, opponent_slots >= 1 and landmark_slots >= 0, got {ally_slots}, "
                              f"{opponent_slots}, {landmark_slots}")
-        self.self_dim = self_dim = observation_space[layout.SELF].shape[0]
+        self.self_position = self_position
+        self.self_start = 0 if self_position else 2
+        """The first self column the vector holds."""
+        self.self_dim = self_dim = observation_space[layout.SELF].shape[0] - self.self_start
         self.entity_dim = observation_space[layout.OPPONENTS].shape[1]
         features = self_dim + (self.ally_slots + self.opponent_slots + self.landmark_slots) * (self.entity_dim + 1)
         super().__init__(observation_space, features_dim=features)
@@ -98,7 +103,7 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
         :return: ``(R, features_dim)`` and no opponent predictions
         """
         self_obs = observations[layout.SELF]
-        parts = [self_obs]
+        parts = [self_obs[:, self.self_start:]]
         for key, mask_key, slots in (
             (layout.ALLIES, layout.ALLIES_MASK, self.ally_slots),
             (layout.OPPONENTS, layout.OPPONENTS_MASK, self.opponent_slots),
@@ -129,12 +134,13 @@ class EntityMLPCriticExtractor(EntityMLPExtractor):
     :param ally_slots: teammate slots (``None``: the space's ``N - 1``)
     :param opponent_slots: opponent slots (``None``: the space's ``M``)
     :param landmark_slots: landmark slots (``None``: the space's ``L``, 0 without a landmark table)
+    :param self_position: whether the vector holds the self row's world position (:class:`EntityMLPExtractor`)
     """
 
     def __init__(self, observation_space: spaces.Dict, features_dim: int, ally_slots: int | None = None,
-                 opponent_slots: int | None = None, landmark_slots: int | None = None):
+                 opponent_slots: int | None = None, landmark_slots: int | None = None, self_position: bool = True):
         super().__init__(observation_space, ally_slots=ally_slots, opponent_slots=opponent_slots,
-                         landmark_slots=landmark_slots)
+                         landmark_slots=landmark_slots, self_position=self_position)
         self._features_dim = features_dim
         self.linear = th.nn.Linear(self.flat_dim, features_dim)
 

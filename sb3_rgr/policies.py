@@ -21,7 +21,8 @@ from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 
 CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "opponent_summary",
-                  "relation_residual", "nearest_allies", "nearest_opponents", "landmarks", "nearest_landmarks")
+                  "relation_residual", "nearest_allies", "nearest_opponents", "landmarks", "nearest_landmarks",
+                  "self_position")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -194,6 +195,8 @@ class RGRPolicy(TeamPolicy):
     :param landmarks: the extractors' landmark branch (``None``: when the observation space has a landmark table;
         decided here and saved, so a model keeps its parameters on an env with or without landmarks)
     :param nearest_landmarks: locality: the landmarks each agent attends to, nearest first (``None``: all)
+    :param self_position: the extractors read the self row's world position (``False``: only the columns after
+        it; :class:`~sb3_rgr.extractor.RGRExtractor`)
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
@@ -232,6 +235,7 @@ class RGRPolicy(TeamPolicy):
         nearest_opponents: int | None = None,
         landmarks: bool | None = None,
         nearest_landmarks: int | None = None,
+        self_position: bool = True,
         critic_opponent_graph: bool | None = None,
         critic_features: str = "graph",
         critic_ally_slots: int | None = None,
@@ -261,6 +265,7 @@ class RGRPolicy(TeamPolicy):
             nearest_opponents=nearest_opponents,
             landmarks=layout.landmark_count(observation_space) > 0 if landmarks is None else landmarks,
             nearest_landmarks=nearest_landmarks,
+            self_position=self_position,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:
@@ -326,6 +331,7 @@ class RGRPolicy(TeamPolicy):
                 self.observation_space, self.features_dim, ally_slots=self.critic_slots["critic_ally_slots"],
                 opponent_slots=self.critic_slots["critic_opponent_slots"],
                 landmark_slots=self.critic_slots["critic_landmark_slots"],
+                self_position=self.extractor_sizes["self_position"],
             )
         elif self.critic_opponent_graph != self.opponent_graph:
             # Replaced before SB3's _build, which initialises the modules and builds the optimizer over them.
@@ -360,6 +366,7 @@ class EntityMLPPolicy(TeamPolicy):
     :param opponent_slots: opponent slots (``None``: the training scenario's ``M``)
     :param landmark_slots: landmark slots, nearest first (``None``: the training scenario's ``L``, 0 without a
         landmark table)
+    :param self_position: the flat vector holds the self row's world position (``False``: only the columns after it)
     :param kwargs: the rest of :class:`~stable_baselines3.common.policies.ActorCriticPolicy`'s arguments
     """
 
@@ -372,9 +379,11 @@ class EntityMLPPolicy(TeamPolicy):
         ally_slots: int | None = None,
         opponent_slots: int | None = None,
         landmark_slots: int | None = None,
+        self_position: bool = True,
         **kwargs: Any,
     ):
         n_agents, n_opponents = layout.check_space(observation_space)
+        self.self_position = self_position
         # The slot counts are fixed here and saved, so a model loaded for another team size keeps its input width.
         self.slots = dict(
             ally_slots=n_agents - 1 if ally_slots is None else ally_slots,
@@ -385,7 +394,8 @@ class EntityMLPPolicy(TeamPolicy):
         kwargs.pop("features_extractor_kwargs", None)
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch=[64, 64] if net_arch is None else net_arch,
-            features_extractor_class=EntityMLPExtractor, features_extractor_kwargs=self.slots, **kwargs,
+            features_extractor_class=EntityMLPExtractor,
+            features_extractor_kwargs=dict(self.slots, self_position=self_position), **kwargs,
         )
 
     def size_kwargs(self) -> dict[str, Any]:
@@ -395,7 +405,7 @@ class EntityMLPPolicy(TeamPolicy):
         data = super()._get_constructor_parameters()
         data.pop("features_extractor_class", None)
         data.pop("features_extractor_kwargs", None)
-        data.update(self.slots)
+        data.update(self.slots, self_position=self.self_position)
         return data
 
 

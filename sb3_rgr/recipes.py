@@ -62,6 +62,11 @@ def _check_choice(kind: str, value: Any, choices: tuple[Any, ...]) -> None:
 
 CRITICS: tuple[str, ...] = ("shared", "mlp", "graph", "transfer")
 """The value functions of CPF-RGR and TRANSFER (:attr:`Settings.critic`)."""
+FRAMES: tuple[str, ...] = ("world", "local")
+"""What a policy knows of its own place (:attr:`Settings.frame`)."""
+WALL_VIEW: float = 2.0
+"""The clip of the wall distances of the ``"local"`` frame: the default arena's half-size, so that in the default
+arena the four distances tell the position exactly as often as a wall is within reach."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +109,11 @@ class Settings:
     :param nearest_opponents: locality: each agent attends to only this many nearest alive opponents (``None``:
         every opponent); it also caps the MLP critic's opponent slots
     :param max_cycles: episode limit in steps
+    :param frame: ``"world"``: the policy reads its own position in the world; ``"local"``: the env adds the
+        distances to the walls (clipped at :data:`WALL_VIEW`) and the policy reads those instead of the position, so
+        that what it sees does not depend on the arena's size (:func:`env_options`)
+    :param sensing_range: entities farther than this are out of an agent's observation and communication
+        (``None``: every entity is seen)
     """
 
     n_envs: int = 64
@@ -133,11 +143,16 @@ class Settings:
     nearest_allies: int | None = 4
     nearest_opponents: int | None = 3
     max_cycles: int = 50
+    frame: Literal["world", "local"] = "world"
+    sensing_range: float | None = None
 
     def __post_init__(self) -> None:
         _check_choice("lr_schedule", self.lr_schedule, ("constant", "linear"))
         _check_choice("critic", self.critic, CRITICS)
         _check_choice("opponent_summary", self.opponent_summary, ("lstm", "mean"))
+        _check_choice("frame", self.frame, FRAMES)
+        if self.sensing_range is not None and not self.sensing_range > 0:
+            raise ValueError(f"sensing_range must be > 0 or None, got {self.sensing_range}")
         if not 0.0 <= self.lr_decay_from < 1.0:
             raise ValueError(f"lr_decay_from must be in [0, 1), got {self.lr_decay_from}")
 
@@ -254,9 +269,10 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
     :param settings: the settings to map
     """
     _check_choice("method", method, METHODS)
+    frame = {} if settings.frame == "world" else {"self_position": False}
     if method == "mlp":
         return dict(net_arch=[settings.hidden_dim, settings.hidden_dim], ally_slots=n_agents - 1,
-                    opponent_slots=n_opponents)
+                    opponent_slots=n_opponents, **frame)
     critic = settings.critic
     critic_slots = {}
     if critic == "mlp":
@@ -274,8 +290,19 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
         nearest_allies=settings.nearest_allies, nearest_opponents=settings.nearest_opponents,
         share_features_extractor=critic == "shared",
         critic_opponent_graph=(critic == "graph" and method == "cpf-rgr") if critic in ("graph", "transfer") else None,
-        critic_features="mlp" if critic == "mlp" else "graph",
+        critic_features="mlp" if critic == "mlp" else "graph", **frame,
     )
+
+
+def env_options(settings: Settings) -> dict[str, Any]:
+    """The task options that ``settings``' observation needs (``envs.make_vec_env(..., **env_options(s))``): the
+    sensing range and, in the ``"local"`` frame, the wall distances; empty for the default observation."""
+    options: dict[str, Any] = {}
+    if settings.sensing_range is not None:
+        options["sensing_range"] = settings.sensing_range
+    if settings.frame == "local":
+        options["wall_view"] = WALL_VIEW
+    return options
 
 
 def _capped(count: int, limit: int | None) -> int:
@@ -359,10 +386,11 @@ class Recipe:
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``envs.make_vec_env(recipe.task, **recipe.env_kwargs, seed=...)``: the games,
-        the scenario, the reward mode, the episode limit and the shaping discount (the learner's ``gamma``)."""
+        the scenario, the reward mode, the episode limit, the shaping discount (the learner's ``gamma``) and the
+        observation's options (:func:`env_options`)."""
         s = self.settings
         return dict(n_envs=s.n_envs, n_agents=self.n_agents, n_opponents=self.n_opponents, reward=self.reward,
-                    max_cycles=s.max_cycles, shaping_gamma=s.gamma)
+                    max_cycles=s.max_cycles, shaping_gamma=s.gamma, **env_options(s))
 
     @property
     def total_timesteps(self) -> int:

@@ -124,7 +124,7 @@ def run_evaluations(evaluations: Sequence[Sequence[Any]], run_dir: Path) -> None
     """The extra evaluations of a study trial (``Point.evaluations``), each written once to ``RUN/eval/{name}.*``
     with the run's own test settings (``--eval-episodes`` capped by the evaluation's ``max_episodes``,
     ``--eval-envs``, the test seed of train.py), so a trial killed between two of them redoes only the missing."""
-    from ..config import parse_scenarios
+    from ..config import env_options, parse_scenarios
     from ..evaluation import evaluate
     from ..model import resolve_device
     from ..tables import generalization_table, results_table, write_results
@@ -139,7 +139,7 @@ def run_evaluations(evaluations: Sequence[Sequence[Any]], run_dir: Path) -> None
         policy = runs.resolve_policy(str(model))
         summaries = evaluate(args.task, parse_scenarios(evaluation.scenarios), [policy], (), episodes,
                              args.eval_envs, seed=TEST_SEED, max_cycles=args.max_cycles,
-                             device=resolve_device(args.device))
+                             device=resolve_device(args.device), env_options=env_options(args))
         title = f"{args.task}, stage {evaluation.stage} model of {run_dir.name}, {episodes} test episodes (95% CI)"
         table = generalization_table(summaries, title) if len(summaries) > 1 else results_table(summaries, title)
         write_results(summaries, run_dir / runs.EVAL, table, stem=evaluation.name)

@@ -1,0 +1,118 @@
+"""Arenas that grow with the teams (density), the sensing range and the local frame (wall distances)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch as th
+
+import envs
+from envs.config import density_arena
+from sb3_rgr import RGRPPO, layout, recipes
+
+
+def test_density_sets_the_arena_and_a_limit_that_grows_with_its_side():
+    assert density_arena(5, 2, 1.0) == (2.0, 50)
+    a, limit = density_arena(50, 20, 1.0)
+    assert a == pytest.approx(2 * math.sqrt(70 / 7)) and limit == int(25 * a) == 158
+    assert density_arena(50, 20, 1.0, max_cycles=100)[1] == int(50 * a)  # twice the limit at every size
+    a4, _ = density_arena(50, 20, 4.0)
+    assert a4 == pytest.approx(a / 2)  # four times the density: half the side
+    config = envs.make_config("predator-prey", n_agents=20, n_opponents=8, density=1.0)
+    assert (config.arena_half_size, config.max_cycles) == density_arena(20, 8, 1.0)
+    with pytest.raises(ValueError, match="not both"):
+        envs.make_config("predator-prey", density=1.0, arena_half_size=3.0)
+    with pytest.raises(ValueError, match="predator-prey option"):
+        envs.make_config("defender-attacker", density=1.0)
+    for bad in (0.0, -1.0, math.inf):
+        with pytest.raises(ValueError, match="density must be"):
+            envs.make_config("predator-prey", density=bad)
+    for name in ("sensing_range", "wall_view"):
+        with pytest.raises(ValueError, match=f"{name} must be > 0"):
+            envs.make_config("predator-prey", **{name: 0.0})
+
+
+def _placed(task: envs.NativeVecEnv, agents, prey) -> dict[str, np.ndarray]:
+    task.task.agent_pos[0] = agents
+    task.task.opp_pos[0] = prey
+    return task.observe()
+
+
+def test_entities_beyond_the_sensing_range_are_masked_out():
+    venv = envs.make_vec_env("predator-prey", 1, n_agents=3, n_opponents=2, seed=0, sensing_range=1.0, monitor=False)
+    venv.reset()
+    obs = _placed(venv, [[0.0, 0.0], [0.5, 0.0], [-1.5, 0.0]], [[0.0, 0.9], [1.2, 1.2]])
+    # Agent 0: teammate 1 at 0.5 seen, teammate 2 at 1.5 not; prey 0 at 0.9 seen, prey 1 at 1.7 not.
+    assert obs[layout.ALLIES_MASK][0].tolist() == [1.0, 0.0]
+    assert obs[layout.OPPONENTS_MASK][0].tolist() == [1.0, 0.0]
+    assert np.all(obs[layout.ALLIES][0, 1] == 0) and np.all(obs[layout.OPPONENTS][0, 1] == 0)
+    assert obs[layout.ALLIES][0, 0, layout.DIST] == pytest.approx(0.5)
+    # Agent 2 sees nobody: both teammates and both prey are beyond 1.0.
+    assert obs[layout.ALLIES_MASK][2].tolist() == [0.0, 0.0] and obs[layout.OPPONENTS_MASK][2].tolist() == [0.0, 0.0]
+    # The prey's side senses the predators within the same range.
+    prey = envs.make_vec_env("predator-prey", 1, n_agents=3, n_opponents=2, seed=0, sensing_range=1.0,
+                             learner="prey", monitor=False)
+    prey.reset()
+    seen = _placed(prey, [[0.0, 0.0], [0.5, 0.0], [-1.5, 0.0]], [[0.0, 0.9], [1.2, 1.2]])
+    assert seen[layout.OPPONENTS_MASK][0].tolist() == [1.0, 0.0, 0.0]  # prey 0: predator 0 at 0.9 only
+    assert seen[layout.OPPONENTS_MASK][1].tolist() == [0.0, 0.0, 0.0]
+    assert seen[layout.ALLIES_MASK][0].tolist() == [0.0]  # the other prey is 1.25 away
+
+
+def test_out_of_range_teammates_are_out_of_communication():
+    from sb3_rgr.modules import neighbour_matrix
+
+    venv = envs.make_vec_env("predator-prey", 1, n_agents=3, n_opponents=1, seed=0, sensing_range=1.0, monitor=False)
+    venv.reset()
+    obs = _placed(venv, [[0.0, 0.0], [0.5, 0.0], [1.8, 0.0]], [[0.0, 0.5]])
+    hears = neighbour_matrix(th.as_tensor(obs[layout.ALLIES_MASK]).reshape(1, 3, 2),
+                             th.as_tensor(obs[layout.SELF][:, :2]).reshape(1, 3, 2))
+    # 0 and 1 hear each other; 2 is 1.3 from 1 and 1.8 from 0: it hears nobody and nobody hears it.
+    assert hears[0, 0, 1] and hears[0, 1, 0] and not hears[0, 2, :2].any() and not hears[0, :2, 2].any()
+
+
+def test_the_local_frame_adds_clipped_wall_distances():
+    venv = envs.make_vec_env("predator-prey", 1, n_agents=2, n_opponents=1, seed=0, wall_view=1.0,
+                             arena_half_size=3.0, monitor=False)
+    venv.reset()
+    obs = _placed(venv, [[2.5, -2.8], [0.0, 0.0]], [[1.0, 1.0]])
+    assert venv.observation_space[layout.SELF].shape == (8,)
+    assert obs[layout.SELF][0, 4:].tolist() == pytest.approx([1.0, 0.5, 0.2, 1.0])  # west, east, south, north
+    assert obs[layout.SELF][1, 4:].tolist() == pytest.approx([1.0, 1.0, 1.0, 1.0])
+    assert obs[layout.SELF][0, :2].tolist() == pytest.approx([2.5, -2.8])  # the position stays, for the targets
+
+
+@pytest.mark.parametrize("method", ["cpf-rgr", "transfer", "mlp"])
+def test_a_local_frame_policy_does_not_read_its_world_position(method):
+    settings = dataclasses.replace(recipes.tuned("predator-prey"), frame="local", hidden_dim=16, n_envs=4)
+    recipe = recipes.get("predator-prey", method, 3, 2, **{f.name: getattr(settings, f.name)
+                                                          for f in dataclasses.fields(settings)})
+    venv = envs.make_vec_env("predator-prey", **recipe.env_kwargs, seed=0)
+    model = RGRPPO(recipe.policy, venv, **recipe.model_kwargs, seed=0, device="cpu")
+    obs = venv.reset()
+    shifted = {k: v.copy() for k, v in obs.items()}
+    shifted[layout.SELF][:, :2] += 7.0  # the same scene anywhere in a bigger world
+    with th.no_grad():
+        a = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0]).distribution.logits
+        b = model.policy.get_distribution(model.policy.obs_to_tensor(shifted)[0]).distribution.logits
+        va = model.policy.predict_values(model.policy.obs_to_tensor(obs)[0])
+        vb = model.policy.predict_values(model.policy.obs_to_tensor(shifted)[0])
+    assert th.equal(a, b) and th.equal(va, vb)
+    # ... while the wall columns do count.
+    moved = {k: v.copy() for k, v in obs.items()}
+    moved[layout.SELF][:, 4:] = 0.1
+    with th.no_grad():
+        c = model.policy.get_distribution(model.policy.obs_to_tensor(moved)[0]).distribution.logits
+    assert not th.equal(a, c)
+
+
+def test_default_options_keep_the_observation_and_the_policy_kwargs():
+    venv = envs.make_vec_env("predator-prey", 2, seed=0, monitor=False)
+    assert venv.observation_space[layout.SELF].shape == (4,)
+    assert "self_position" not in recipes.policy_kwargs("cpf-rgr", 5, 2)
+    assert recipes.env_options(recipes.TUNED) == {}
+    local = dataclasses.replace(recipes.TUNED, frame="local", sensing_range=2.0)
+    assert recipes.env_options(local) == {"sensing_range": 2.0, "wall_view": recipes.WALL_VIEW}
