@@ -135,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
         gif = record_episode_gif(lambda: env_for_gif(first), teams, args.render, note=f"seed {args.seed}{against}")
         print(f"GIF of {' | '.join(label for label, _ in teams)} on {scenarios[0]} (seed {args.seed}): {gif}")
 
+    if args.export_onnx:
+        if not policies:
+            raise CLIError("--export-onnx needs a run folder or model file")
+        from rgr_cli.model import export_onnx
+
+        print(f"ONNX graph of {policies[0].model_path}: {export_onnx(policies[0], args.export_onnx)}")
+
     if args.plot:
         run_dirs = [p.run_dir for p in policies if p.run_dir is not None]
         if not run_dirs:

@@ -717,6 +717,8 @@ class EvalOutputs:
     """Write one test episode as a GIF here: every policy and the greedy team side by side on the same episode."""
     plot: bool = False
     """Draw the training curves (success rate and return against env steps) of the given runs."""
+    export_onnx: str | None = None
+    """Write the first policy here as an ONNX graph for any team size (sb3_rgr.onnx_player plays it)."""
 
 
 EVAL_GROUPS: dict[str, type] = {"targets": EvalTargets, "episodes": EvalEpisodes, "outputs": EvalOutputs}

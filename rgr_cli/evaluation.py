@@ -58,7 +58,11 @@ def evaluate(
             options = {**(ref.env_options if ref is not None else {}), **(env_options or {})}
             env = make_env(task, scenario, n_envs, seed, max_cycles, learner=learner, opponent_policy=opponent_policy,
                            **options)
-            if ref is not None:
+            if ref is not None and ref.model_path.suffix == ".onnx":
+                from sb3_rgr.onnx_player import OnnxPolicy
+
+                act = OnnxPolicy(ref.model_path)  # deterministic: the graph returns the most likely action
+            elif ref is not None:
                 act = model_policy(load_for_eval(ref.model_path, env, device), deterministic)
             elif method == "greedy":
                 act = greedy_policy(task)

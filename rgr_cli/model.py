@@ -166,3 +166,22 @@ def load_for_eval(path: Path, env, device: str):
         return RGRPPO.load_for_env(path, env, n_steps=n_steps, batch_size=n_steps * env.num_envs, device=device)
     except (ValueError, KeyError, RuntimeError) as exc:
         raise CLIError(f"cannot load {path}: {exc}") from None
+
+
+def export_onnx(ref, path: str | Path) -> Path:
+    """Write the policy of ``ref`` (a :class:`~rgr_cli.runs.PolicyRef`) as an ONNX graph that plays any team size
+    (:func:`sb3_rgr.export.export_onnx`), with what a player needs to know in its metadata: the task, the side, the
+    method, the training scenario, the episode limit and the games' task options."""
+    import json
+
+    from sb3_rgr import RGRPPO
+    from sb3_rgr.export import export_onnx as export
+
+    try:
+        model = RGRPPO.load(ref.model_path, device="cpu")
+    except (ValueError, KeyError, RuntimeError) as exc:
+        raise CLIError(f"cannot load {ref.model_path}: {exc}") from None
+    metadata = {"task": ref.task, "side": ref.side or recipes.SIDES[ref.task][0],
+                "plays_team": str(ref.plays_team).lower(), "method": ref.method, "trained_on": str(ref.trained_on),
+                "max_cycles": str(ref.max_cycles), "env_options": json.dumps(ref.env_options)}
+    return export(model, path, metadata)

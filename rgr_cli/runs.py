@@ -215,12 +215,32 @@ def _run_model(run_dir: Path, args: TrainArgs) -> tuple[Path, Scenario]:
     return model, stages_of(args)[-1]
 
 
+def _onnx_policy(path: Path, task: str) -> PolicyRef:
+    """The :class:`PolicyRef` of an ONNX graph written by :func:`~rgr_cli.model.export_onnx` (its metadata)."""
+    from sb3_rgr.onnx_player import OnnxPolicy
+
+    meta = OnnxPolicy(path).metadata
+    saved = meta.get("task")
+    if saved is None and task == "auto":
+        raise CLIError(f"{path} names no task (not written by evaluate.py --export-onnx); pass --task")
+    if task not in ("auto", saved) and saved is not None:
+        raise CLIError(f"{path} was trained on {saved}, not {task}")
+    run_task = saved if task == "auto" else task
+    method = meta.get("method", "cpf-rgr")
+    default = Scenario(*recipes.DEFAULT_SIZES[run_task])
+    trained_on = Scenario.parse(meta["trained_on"]) if "trained_on" in meta else default
+    return PolicyRef(f"{METHOD_LABELS[method]} (ONNX)", method, path, run_task, trained_on,
+                     int(meta.get("max_cycles", 50)), None, meta.get("side"), json.loads(meta.get("env_options", "{}")))
+
+
 def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> PolicyRef:
     """A run folder (its final model, else its newest good checkpoint) or a model / checkpoint ``.zip``; a
     broken model file is a :class:`CLIError` that names the newest good checkpoint of its run."""
     from .checkpoints import CheckpointError, check_archive, read_model_info, read_trainer_state
 
     path = Path(target)
+    if path.suffix == ".onnx" and path.is_file():
+        return _onnx_policy(path, task)
     if path.is_dir():
         args, _ = load_config(path)
         if task not in ("auto", args.task):

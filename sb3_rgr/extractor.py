@@ -6,6 +6,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_rgr import layout
 from sb3_rgr.modules import (
@@ -20,6 +21,7 @@ from sb3_rgr.modules import (
     nearest_entities,
     neighbour_matrix,
     self_as_entity,
+    tracing,
 )
 
 OPPONENT_SUMMARIES = ("lstm", "mean")
@@ -51,7 +53,7 @@ def check_team_rows(team: th.Tensor, n_agents: int) -> None:
 
 def _zero_absent(rows: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """Rows ``(R, K, F)`` with those of absent entities (``mask`` ``(R, K)`` zero) set to zero."""
-    if bool((mask > 0).all()):
+    if not tracing() and bool((mask > 0).all()):
         return rows
     return th.where(mask[..., None] > 0, rows, 0.0)
 
@@ -190,7 +192,7 @@ class RGRExtractor(BaseFeaturesExtractor):
             return h_self.new_zeros(h_self.shape[0], self.hidden_dim)
         mask = observations[layout.LANDMARKS_MASK]
         table = _zero_absent(table, mask)
-        if self.nearest_landmarks is not None and table.shape[1] > self.nearest_landmarks:
+        if self.nearest_landmarks is not None and (table.shape[1] > self.nearest_landmarks or tracing()):
             table, mask, _ = nearest_entities(table, mask, self.nearest_landmarks)
         return self.landmark_attention(h_self, table, mask)
 
@@ -215,22 +217,29 @@ class RGRExtractor(BaseFeaturesExtractor):
         rows, n_allies = allies.shape[:2]
         n_agents = n_allies + 1
         n_slots = opponents_mask.shape[1]
-        check_team_rows(observations[layout.TEAM], n_agents)
+        if not tracing():  # a traced graph has no team key: its caller passes whole teams
+            check_team_rows(observations[layout.TEAM], n_agents)
         # Dead and absent rows are zeroed so that nothing downstream can depend on their content.
         opponents = _zero_absent(observations[layout.OPPONENTS], opponents_mask)
         allies = _zero_absent(allies, allies_mask)
         # Locality: below, "the opponents" and "the teammates" are each agent's nearest ones; on a scenario no
         # larger than the limits nothing is selected and the computation is the full one.
         opponent_slots = None
-        if self.nearest_opponents is not None and n_slots > self.nearest_opponents:
+        # Traced, the selection always runs: on no more entities than it keeps it only reorders them (nearest first),
+        # which the permutation-invariant modules below do not see.
+        if self.nearest_opponents is not None and (n_slots > self.nearest_opponents or tracing()):
             opponents, opponents_mask, opponent_slots = nearest_entities(
                 opponents, opponents_mask, self.nearest_opponents
             )
         heard_mask = allies_mask
-        if self.nearest_allies is not None and n_allies > self.nearest_allies:
+        if self.nearest_allies is not None and (n_allies > self.nearest_allies or tracing()):
             allies, allies_mask, ally_slots = nearest_entities(allies, allies_mask, self.nearest_allies)
-            # The communication graph: each agent hears its nearest present teammates (ally-table columns).
-            heard_mask = th.zeros_like(heard_mask).scatter(1, ally_slots, allies_mask)
+            # The communication graph: each agent hears its nearest present teammates (ally-table columns; traced,
+            # the selection's padding columns come after them and are cut off).
+            heard = th.zeros_like(heard_mask)
+            if tracing():
+                heard = F.pad(heard, (0, self.nearest_allies))
+            heard_mask = heard.scatter(1, ally_slots, allies_mask)[:, :n_allies]
 
         h_a = self.agent_graph(self_obs if self.self_position else self_obs[:, 2:], opponents, opponents_mask)
         predictions = None
@@ -238,8 +247,8 @@ class RGRExtractor(BaseFeaturesExtractor):
             agents = th.cat([self_as_entity(self_obs, self.entity_dim)[:, None], allies], dim=1)
             agents_mask = th.cat([allies_mask.new_ones(rows, 1), allies_mask], dim=1)  # (R, 1 + allies), also N = 1
             h_opp = self.relation_graph(agents, agents_mask, opponents, opponents_mask)
-            predictions = self.predictor(h_opp, opponents)
-            if opponent_slots is not None:
+            predictions = None if tracing() else self.predictor(h_opp, opponents)  # a traced graph only acts
+            if opponent_slots is not None and predictions is not None:
                 predictions = predictions.new_full((rows, n_slots, predictions.shape[-1]), float("nan")).scatter(
                     1, opponent_slots[..., None].expand_as(predictions), predictions
                 )
@@ -258,8 +267,12 @@ class RGRExtractor(BaseFeaturesExtractor):
         m = self.fusion(th.cat(fused, dim=-1) if len(fused) > 1 else h_a)
 
         n_teams = rows // n_agents
+        if tracing():  # ONNX reads a zero in a reshape as "keep this axis": a lone agent's table goes padded
+            heard = F.pad(heard_mask, (0, 1)).reshape(n_teams, n_agents, n_agents)[..., :n_allies]
+        else:
+            heard = heard_mask.reshape(n_teams, n_agents, n_allies)
         neighbours = neighbour_matrix(
-            heard_mask.reshape(n_teams, n_agents, n_allies),
+            heard,
             self_obs[:, :2].reshape(n_teams, n_agents, 2),
             self.comm_range,
         )

@@ -8,7 +8,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch.nn import functional as F
 
 from sb3_rgr import layout
-from sb3_rgr.modules import nearest_entities
+from sb3_rgr.modules import nearest_entities, tracing
 
 
 def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tensor, th.Tensor]:
@@ -20,7 +20,9 @@ def nearest_slots(rows: th.Tensor, mask: th.Tensor, slots: int) -> tuple[th.Tens
     :return: ``(R, slots, F_e)`` and ``(R, slots)``
     """
     n_entities = rows.shape[1]
-    if n_entities < slots:
+    if tracing():  # a traced graph pads whatever the size: the absent rows sort last and come out zero
+        rows, mask = F.pad(rows, (0, 0, 0, slots)), F.pad(mask, (0, slots))
+    elif n_entities < slots:
         rows = F.pad(rows, (0, 0, 0, slots - n_entities))
         mask = F.pad(mask, (0, slots - n_entities))
     picked, kept, _ = nearest_entities(rows, mask, slots)

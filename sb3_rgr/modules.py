@@ -17,6 +17,13 @@ from torch.nn import functional as F
 from sb3_rgr import kernels
 
 
+def tracing() -> bool:
+    """Whether the modules are being traced into a graph (``torch.onnx.export``, :mod:`sb3_rgr.export`): every
+    module then takes its general path, the one whose result does not depend on a fast path chosen by the values
+    (all opponents alive) or the sizes (no more entities than the locality keeps) of the traced example."""
+    return th.jit.is_tracing()
+
+
 def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tensor:
     """Softmax of ``scores`` over ``dim`` restricted to ``mask``.
 
@@ -31,7 +38,7 @@ def masked_softmax(scores: th.Tensor, mask: th.Tensor, dim: int = -1) -> th.Tens
     # Written out rather than th.softmax: PyTorch's CPU softmax over a short last axis (2 to 20 entities
     # here) is 3-6x slower than these few element-wise kernels, forward and backward.
     mask = mask.bool()
-    if bool(mask.all()):
+    if not tracing() and bool(mask.all()):
         shifted = scores - scores.amax(dim=dim, keepdim=True).detach()
         weights = shifted.exp()
         return weights / weights.sum(dim=dim, keepdim=True)
@@ -48,10 +55,17 @@ def nearest_entities(rows: th.Tensor, mask: th.Tensor, k: int) -> tuple[th.Tenso
     :param rows: ``(R, K_all, F_e)`` entity rows, relative position first (``k <= K_all``)
     :param mask: ``(R, K_all)``
     :param k: how many rows to keep
-    :return: the kept rows ``(R, k, F_e)``, their mask ``(R, k)`` and their slots ``(R, k)`` (int64)
+    :return: the kept rows ``(R, k, F_e)``, their mask ``(R, k)`` and their slots ``(R, k)`` (int64); traced, slots
+        from ``K_all`` on are absent padding rows
     """
+    if tracing():
+        # ONNX has no stable sort, and a top-k needs k rows: k absent rows are appended, which sort last.
+        rows, mask = F.pad(rows, (0, 0, 0, k)), F.pad(mask, (0, k))
     key = (rows[..., 0].square() + rows[..., 1].square()).detach().masked_fill(~(mask > 0), float("inf"))
-    slots = th.argsort(key, dim=1, stable=True)[:, :k]
+    if tracing():
+        slots = th.topk(key, k, dim=1, largest=False, sorted=True).indices
+    else:
+        slots = th.argsort(key, dim=1, stable=True)[:, :k]
     return gather_rows(rows, slots), th.gather(mask, 1, slots), slots
 
 
@@ -303,15 +317,24 @@ class OpponentLSTM(nn.Module):
         """
         alive = opponents_mask.bool()
         n_alive = alive.sum(dim=1)
-        all_alive = bool(alive.all())
+        all_alive = not tracing() and bool(alive.all())
         if order_key is None and all_alive:
             packed = h_opp  # nothing to compact or reorder
         else:
-            longest = max(int(n_alive.max()), 1) if n_alive.numel() else 1
+            # Traced: every slot, the dead ones last; the causal LSTM's output at the last alive one is the same.
+            longest = h_opp.shape[1] if tracing() else max(int(n_alive.max()), 1) if n_alive.numel() else 1
             if order_key is None:
-                order = th.argsort((~alive).to(th.int8), dim=1, stable=True)
+                key = (~alive).to(th.int8)
             else:
-                order = th.argsort(order_key.detach().masked_fill(~alive, float("inf")), dim=1, stable=True)
+                key = order_key.detach().masked_fill(~alive, float("inf"))
+            if tracing():
+                # ONNX has no stable sort: the slot index breaks the ties of the dead-or-alive key, and rows that
+                # tie on a distance are taken in either order.
+                if order_key is None:
+                    key = key * h_opp.shape[1] + th.arange(h_opp.shape[1], device=key.device)
+                order = th.topk(key.float(), h_opp.shape[1], dim=1, largest=False, sorted=True).indices
+            else:
+                order = th.argsort(key, dim=1, stable=True)
             packed = gather_rows(h_opp, order[:, :longest])
         if h_opp.device.type != "cpu" or h_opp.shape[0] <= self.ONEDNN_MAX_ROWS:
             out, _ = self.lstm(packed)
@@ -429,7 +452,7 @@ def neighbour_matrix(
     :return: ``(B, N, N)`` bool
     """
     batch, n = allies_mask.shape[:2]
-    eye = th.eye(n, dtype=th.bool, device=allies_mask.device)
+    eye = th.eye(n, device=allies_mask.device) > 0  # a float identity: ONNX runtimes lack a boolean one
     padded = F.pad(allies_mask.bool(), (0, 1))
     # column of teammate k in agent i's ally table; the diagonal points at the padding column
     agent = th.arange(n, device=allies_mask.device)

@@ -84,8 +84,10 @@ def ops() -> ModuleType | None:
 
 
 def usable(x: th.Tensor) -> bool:
-    """Whether the fused kernels can take ``x``: a CPU float32 / float64 tensor, and a built extension."""
-    return x.device.type == "cpu" and x.dtype in (th.float32, th.float64) and ops() is not None
+    """Whether the fused kernels can take ``x``: a CPU float32 / float64 tensor, a built extension, and no graph
+    being traced (an exported graph holds the general path)."""
+    return (x.device.type == "cpu" and x.dtype in (th.float32, th.float64) and not th.jit.is_tracing()
+            and ops() is not None)
 
 
 class TeamAttentionHop(th.autograd.Function):
