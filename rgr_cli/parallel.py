@@ -1,6 +1,11 @@
 """The data-parallel processes of ``train.py --workers W``: rank 0 is the calling process, ranks 1 .. W-1 are
 spawned here, and all of them meet in one gloo process group (a rendezvous file in a fresh temporary folder).
 
+Started by ``torchrun`` (or any launcher that sets ``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR`` and ``MASTER_PORT``),
+every process is already a rank: they meet through ``env://`` instead, rank 0 tells the others the run's folder
+and name (:func:`share_invocation`), and the ranks may sit on several machines, which then average their gradients
+through gloo rather than through one machine's shared memory.
+
 Every rank runs the same :class:`~rgr_cli.trainer.Trainer`; the ranks above 0 write nothing. A rank that fails takes
 the others down with it: the survivors' next collective fails on the closed connection; a watchdog thread ends rank
 0 when a spawned rank exits with an error (it may do so before joining the group, where rank 0 would wait for it),
@@ -25,6 +30,31 @@ from .config import TrainArgs, worker_count
 
 TIMEOUT = datetime.timedelta(minutes=30)
 """How long a collective waits for a rank that neither answers nor closes its connection."""
+
+
+def launched() -> tuple[int, int] | None:
+    """``(rank, world size)`` of a process that a launcher such as ``torchrun`` started as one rank of a group, else
+    ``None``."""
+    if all(name in os.environ for name in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")):
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    return None
+
+
+def join_launched_group() -> None:
+    """Join the launcher's group (``env://``, gloo: data-parallel training runs on the CPU)."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method="env://", timeout=TIMEOUT)
+
+
+def share_invocation(invocation):
+    """Rank 0's :class:`~rgr_cli.parsing.TrainInvocation` on every rank of the launched group: the run's folder and
+    name (which hold the time of rank 0's start) and whether it resumes."""
+    import torch.distributed as dist
+
+    shared = [invocation]
+    dist.broadcast_object_list(shared, src=0)
+    return shared[0]
 
 
 def _join_group(rank: int, world: int, rendezvous: str) -> None:
@@ -79,6 +109,13 @@ def data_parallel(args: TrainArgs, run_dir: Path, name: str, resume_from: tuple[
         yield
         return
     import torch.distributed as dist
+
+    if launched() is not None:  # every rank runs already, in a group it joined (join_launched_group)
+        try:
+            yield
+        finally:
+            dist.destroy_process_group()
+        return
 
     folder = Path(tempfile.mkdtemp(prefix="sb3_rgr_rendezvous_"))
     rendezvous = str(folder / "group")

@@ -80,6 +80,13 @@ def parse_train(argv: Sequence[str]) -> TrainInvocation:
                 f"--{f.replace('_', '-')} cannot change on --resume (the run has {getattr(saved, f)!r}, "
                 f"got {getattr(args, f)!r}); start a new run instead"
             )
+    from .parallel import launched
+
+    launch = launched()
+    if launch is not None:  # torchrun: the launcher's processes are the workers
+        if args.workers not in (None, launch[1]):
+            raise CLIError(f"--workers {args.workers}: torchrun started {launch[1]} processes; drop --workers")
+        args = dataclasses.replace(args, workers=launch[1])
     if args.workers is None:
         args = dataclasses.replace(args, workers=default_workers(args))
     validate_train(args)

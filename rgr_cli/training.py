@@ -36,8 +36,15 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
     from . import runs
     from .checkpoints import CheckpointError, CheckpointManager
     from .guards import NonFiniteError
-    from .parallel import data_parallel
+    from .parallel import data_parallel, join_launched_group, launched, share_invocation
     from .trainer import Trainer, stage_budgets
+
+    launch = launched()
+    if launch is not None:
+        join_launched_group()
+        invocation = share_invocation(invocation)
+        if launch[0] > 0:
+            return _run_launched_rank(invocation, launch[0])
 
     run_dir = invocation.run_dir
     manager = CheckpointManager(run_dir / runs.CHECKPOINTS, args.keep_checkpoints)
@@ -72,6 +79,25 @@ def run_training(invocation: TrainInvocation, on_update: Callable[[dict[str, Any
     print(f"final model: {final} ({trainer.state.steps} env steps, {trainer.state.updates} updates, "
           f"{trainer.state.elapsed_s / 60:.1f} min)", flush=True)
     evaluate_after_training(args, run_dir)
+    return 0
+
+
+def _run_launched_rank(invocation: TrainInvocation, rank: int) -> int:
+    """A rank above 0 of a launched group: its share of rank 0's run (it writes nothing), resumed from rank 0's
+    checkpoint where rank 0 resumes (a file every rank must see)."""
+    import torch.distributed as dist
+
+    from . import runs
+    from .checkpoints import CheckpointManager
+    from .trainer import Trainer
+
+    args = invocation.args
+    manager = CheckpointManager(invocation.run_dir / runs.CHECKPOINTS, args.keep_checkpoints)
+    resume_from = manager.latest() if invocation.resume else None
+    try:
+        Trainer(args, invocation.run_dir, invocation.name, resume_from, rank=rank).run()
+    finally:
+        dist.destroy_process_group()
     return 0
 
 

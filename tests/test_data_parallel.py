@@ -121,6 +121,55 @@ def test_two_workers_train_resume_and_stay_identical(tmp_path):
     assert trainer_state(run / "model.zip")["updates"] == 4
 
 
+@pytest.mark.slow
+def test_torchrun_launches_the_same_run_as_spawned_workers(tmp_path):
+    import subprocess
+    import sys
+
+    common = [*TINY, "--no-progress", "--total-timesteps", "128"]
+    spawned = train(*common, "--workers", "2", "--run-dir", str(tmp_path / "spawned"))
+    assert spawned.returncode == 0, spawned.stderr
+    root = Path(__file__).resolve().parents[1]
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "train.py"]
+    launched = subprocess.run([*torchrun, *_without_workers(common), "--run-dir", str(tmp_path / "launched")],
+                              cwd=root, capture_output=True, text=True, timeout=240,
+                              env={**_launcher_env(), "WANDB_MODE": "disabled"})
+    assert launched.returncode == 0, launched.stderr
+    assert "leaked" not in launched.stderr
+    a = model_data(tmp_path / "spawned" / "model.zip")["policy"]
+    b = model_data(tmp_path / "launched" / "model.zip")["policy"]
+    assert a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a)  # same seeds, same ranks: same bits
+    assert json.loads((tmp_path / "launched" / "config.json").read_text())["args"]["workers"] == 2
+
+
+def _without_workers(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--workers":
+            skip = True
+        else:
+            out.append(arg)
+    return out
+
+
+def _launcher_env() -> dict[str, str]:
+    import os
+
+    return {k: v for k, v in os.environ.items() if not k.startswith(("WANDB_", "RANK", "WORLD_SIZE", "MASTER_"))}
+
+
+def test_workers_under_torchrun_are_its_processes(monkeypatch):
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", "29500")
+    assert parse_train(["--n-envs", "48", "--total-timesteps", "4800"]).args.workers == 3
+    with pytest.raises(CLIError, match="torchrun started 3 processes"):
+        parse_train(["--workers", "2"])
+
+
 def _fail(*_args) -> None:
     raise RuntimeError("rank 1 broke before joining the group")
 

@@ -112,6 +112,12 @@ class SharedMemoryAverager(GradientAverager):
             raise SharedMemoryUnavailable("rank 0 could not create the shared-memory block")
         if self.rank != 0:
             self.memory = shared_memory.SharedMemory(name=name[0])
+            if "LOCAL_WORLD_SIZE" in os.environ:
+                # A launcher's process has a resource tracker of its own, which would take the block, rank 0's to
+                # unlink, for a leak at exit; spawned ranks share rank 0's tracker.
+                from multiprocessing import resource_tracker
+
+                resource_tracker.unregister(self.memory._name, "shared_memory")
         self.rows = th.from_numpy(np.ndarray((self.world, n), dtype=np.float32, buffer=self.memory.buf))
         self.flags = np.ndarray((self.world,), dtype=np.int64, buffer=self.memory.buf, offset=self.world * n * 4)
         self.flags[self.rank] = 0
@@ -144,8 +150,11 @@ class SharedMemoryAverager(GradientAverager):
 
 
 def gradient_averager(module: nn.Module, group: dist.ProcessGroup | None = None) -> GradientAverager:
-    """The fastest averager for the group: shared memory on x86-64 (every rank on this machine), else gloo."""
-    if platform.machine().lower() in ("x86_64", "amd64"):
+    """The fastest averager for the group: shared memory on x86-64 with every rank on this machine (a launcher such
+    as torchrun says so in ``LOCAL_WORLD_SIZE``), else gloo."""
+    local = os.environ.get("LOCAL_WORLD_SIZE")
+    one_machine = local is None or int(local) == dist.get_world_size(group)
+    if one_machine and platform.machine().lower() in ("x86_64", "amd64"):
         try:
             return SharedMemoryAverager(module, group)
         except SharedMemoryUnavailable:
