@@ -223,8 +223,12 @@ class BatchedTask:
 
     def _potential(self, dist: np.ndarray, alive: np.ndarray) -> np.ndarray:
         """``phi`` of every agent ``(E, N)``: minus ``potential_coef`` times its distance to the nearest alive
-        opponent, 0 where none is alive; ``dist`` is the ``(N, M, E)`` pair table."""
+        opponent, 0 where none is alive; ``dist`` is the ``(N, M, E)`` pair table. With a sensing range the distance
+        is capped at the range: the potential is flat where the agent sees no opponent, so that what it cannot see
+        neither pays nor costs it."""
         nearest = np.ascontiguousarray(np.where(alive.T, dist, np.inf).min(axis=1).T)
+        if self.config.sensing_range is not None:  # inf (none alive) stays inf
+            nearest = np.where(np.isfinite(nearest), np.minimum(nearest, self.config.sensing_range), nearest)
         return np.where(np.isfinite(nearest), -self.config.potential_coef * nearest, 0.0)
 
     def observe(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:

@@ -26,7 +26,7 @@ Reward = Literal["team", "individual"]
 Critic = Literal["shared", "mlp", "graph", "transfer"]
 Side = Literal["predators", "prey", "defenders", "attackers"]
 PresetName = Literal["none", "paper-predator-prey", "paper-defender-attacker", "cpu-predator-prey",
-                     "cpu-defender-attacker"]
+                     "cpu-defender-attacker", "cpu-swarm"]
 
 TASK_NAMES: tuple[str, ...] = recipes.TASKS
 REWARD_NAMES: tuple[str, ...] = ("team", "individual")
@@ -312,6 +312,13 @@ CPU_CURRICULA: dict[str, dict[str, str | int]] = {
                               opponent_summary="lstm"),
 }
 
+# Predator-prey swarms (docs/swarms.md): 5v2's density in arenas that grow with the teams, a sensing range of 2 and the
+# local frame, the default run's first stage, then short mixed stages on bigger teams, rank 1 keeping 5v2.
+SWARM: dict[str, str | int | float] = dict(
+    curriculum="5v2,20v8+5v2,50v20+5v2", stage_steps="1600000,307200,102400", stage_learning_rates="1e-3,3e-4,3e-4",
+    workers=2, density=1.0, frame="local", sensing_range=2.0,
+)
+
 PRESETS: dict[str, dict] = {
     "paper-predator-prey": dict(task="predator-prey", curriculum=PAPER_CURRICULA["predator-prey"], **PAPER_SETTINGS),
     "paper-defender-attacker": dict(
@@ -319,6 +326,7 @@ PRESETS: dict[str, dict] = {
     ),
     "cpu-predator-prey": dict(task="predator-prey", **CPU_CURRICULA["predator-prey"]),
     "cpu-defender-attacker": dict(task="defender-attacker", **CPU_CURRICULA["defender-attacker"]),
+    "cpu-swarm": dict(task="predator-prey", **SWARM),
 }
 
 # Options that define what is trained; a resumed run must keep them.

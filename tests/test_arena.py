@@ -116,3 +116,58 @@ def test_default_options_keep_the_observation_and_the_policy_kwargs():
     assert recipes.env_options(recipes.TUNED) == {}
     local = dataclasses.replace(recipes.TUNED, frame="local", sensing_range=2.0)
     assert recipes.env_options(local) == {"sensing_range": 2.0, "wall_view": recipes.WALL_VIEW}
+
+
+def test_the_individual_potential_is_flat_beyond_the_sensing_range():
+    config = envs.make_config("predator-prey", n_agents=2, n_opponents=1, sensing_range=1.0, reward="individual")
+    task = envs.get_task("predator-prey").task_cls(config, 2)
+    dist = np.array([[[0.5, 3.0]], [[2.0, 0.2]]])  # (N, M, E): agent 1 of game 0 is beyond the range
+    phi = task._potential(dist, np.array([[True], [False]]))
+    assert phi.tolist() == [[-5.0, -10.0], [0.0, 0.0]]  # capped at the range; nothing alive: 0
+    far = task._potential(np.array([[[5.0]], [[9.0]]]), np.array([[True]]))
+    assert far[0, 0] == far[0, 1] == -10.0  # an opponent out of sight neither pays nor costs
+
+
+def test_the_swarm_preset_parses_and_a_tiny_version_trains_and_evaluates(tmp_path, run_main):
+    import evaluate
+    import train
+    from rgr_cli.parsing import parse_train
+
+    args = parse_train(["--preset", "cpu-swarm"]).args
+    assert (args.density, args.frame, args.sensing_range, args.curriculum) == (1.0, "local", 2.0,
+                                                                              "5v2,20v8+5v2,50v20+5v2")
+    run = tmp_path / "swarm"
+    status, err = run_main(train.main, [
+        "--preset", "cpu-swarm", "--curriculum", "2v1,4v2+2v1", "--stage-steps", "64,32", "--stage-learning-rates",
+        "1e-3,3e-4", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1", "--n-minibatches", "2",
+        "--eval-episodes", "4", "--eval-envs", "2", "--no-progress", "--run-dir", str(run)])
+    assert status == 0, err
+    status, err = run_main(evaluate.main, [str(run), "--scenarios", "6v3", "--episodes", "4", "--n-envs", "2",
+                                           "--out-dir", str(tmp_path / "eval")])
+    assert status == 0, err
+    import json
+
+    rows = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert {r["policy"] for r in rows} >= {"CPF-RGR", "Greedy (scripted)"}
+    # The run's games: 4v2 at density 1 is a 2.0 * sqrt(6 / 7) arena whose limit grows with it.
+    from rgr_cli.runs import resolve_policy
+
+    assert resolve_policy(str(run)).env_options == {"density": 1.0, "sensing_range": 2.0, "wall_view": 2.0}
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["--density", "0"], "--density must be > 0, got 0.0"),
+    (["--density", "-1"], "--density must be > 0"),
+    (["--sensing-range", "0"], "--sensing-range must be > 0, got 0.0"),
+    (["--task", "defender-attacker", "--density", "1"], "--density is a predator-prey option"),
+])
+def test_bad_arena_options_exit_with_one_line(run_main, argv, reason):
+    import evaluate
+    import train
+
+    for main, extra in ((train.main, []), (evaluate.main, ["--task", "predator-prey"])):
+        if main is evaluate.main and "defender-attacker" in argv:
+            extra = []
+        status, err = run_main(main, [*extra, *argv])
+        lines = err.strip().splitlines()
+        assert status == 2 and len(lines) == 1 and reason in lines[0], err
