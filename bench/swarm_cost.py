@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.windows):
         for name, fn in timers.items():
             for size, p in parts.items():
-                seconds.setdefault((name, size), []).append(_median_window(lambda: fn(p), args.seconds))
+                seconds.setdefault((name, size), []).append(_median_window(lambda f=fn, q=p: f(q), args.seconds))
     rows = []
     for name in timers:
         base = statistics.median(seconds[(name, SIZES[0])]) / (args.n_envs * SIZES[0][0])

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                 act = greedy_policy("predator-prey")
             else:
                 transform = position_form(form, half_size)
-                act = (lambda t: lambda obs: model.predict(t(obs), deterministic=True)[0])(transform)
+                act = (lambda t, m: lambda obs: m.predict(t(obs), deterministic=True)[0])(transform, model)
             result = run_episodes(env, act, args.episodes, scenario.n_agents)
             s = summarize(label, "", "predator-prey", text, result.returns, result.lengths, result.successes,
                           **result.outcome_kwargs())
