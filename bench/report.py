@@ -30,6 +30,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "train_throughput": ["--n-envs", "64", "--n-steps", "64"],
     "loop_speed": ["--configs", "cpf-rgr, 2 workers", "cpf-rgr", "transfer", "mlp", "--updates", "4"],
     "profile_update": [],
+    "swarm_cost": ["--n-envs", "64", "--windows", "3"],
 }
 """Each benchmark's arguments in ``make bench``, sized to about 10-15 minutes on 2 cores in all."""
 QUICK: dict[str, list[str]] = {
@@ -37,6 +38,7 @@ QUICK: dict[str, list[str]] = {
     "train_throughput": ["--quick", "--iterations", "1"],
     "loop_speed": ["--quick", "--scenarios", "5v2", "--configs", "cpf-rgr", "mlp"],
     "profile_update": ["--quick", "--n-envs", "8"],
+    "swarm_cost": ["--quick", "--n-envs", "4"],
 }
 """Each benchmark's smoke run (about a minute each on 2 cores)."""
 DEFAULT_OUT = ROOT / "docs" / "benchmarks.md"

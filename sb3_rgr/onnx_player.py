@@ -31,9 +31,9 @@ class OnnxPolicy:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        self.keys = [i.name for i in self.session.get_inputs()]
-        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.runtime = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.keys = [i.name for i in self.runtime.get_inputs()]
+        self.metadata: dict[str, str] = dict(self.runtime.get_modelmeta().custom_metadata_map)
         """What the exporter stored: ``task``, ``side``, ``method``, ``trained_on``, ``env_options`` (JSON)."""
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -45,7 +45,7 @@ class OnnxPolicy:
             else:  # a landmark table the observation lacks: every landmark absent
                 width = obs[layout.OPPONENTS].shape[-1]
                 feed[key] = np.zeros((rows, 0, width) if key == layout.LANDMARKS else (rows, 0), np.float32)
-        return self.session.run(["actions"], feed)[0]
+        return self.runtime.run(["actions"], feed)[0]
 
     @property
     def env_options(self) -> dict:
