@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     from rgr_cli.media import record_episode_gif
     from rgr_cli.model import load_for_eval, make_env, resolve_device
     from rgr_cli.parsing import check_opponent_policy
-    from rgr_cli.plots import plot_generalization, plot_training_curves
+    from rgr_cli.plots import plot_capture_curves, plot_generalization, plot_training_curves
     from rgr_cli.rollout import greedy_policy, model_policy, scripted_rule
     from rgr_cli.tables import generalization_table, results_table, write_results
 
@@ -117,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         paths = write_results(summaries, out_dir, table, stem="generalization" if args.generalize else "results")
         print(table)
         print(f"written: {paths['markdown']}, {paths['csv']}, {paths['json']}")
+        if any(s.capture_curve for s in summaries):
+            print(f"time to capture: {plot_capture_curves(summaries, out_dir / 'time_to_capture.png')}")
 
     if args.render:
         def env_for_gif(policy=None):

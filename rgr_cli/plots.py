@@ -112,6 +112,28 @@ def plot_generalization(summaries: Sequence[Summary], path: str | os.PathLike) -
     return _save(fig, path)
 
 
+def plot_capture_curves(summaries: Sequence[Summary], path: str | os.PathLike) -> Path:
+    """The time-to-capture curves (:attr:`~rgr_cli.stats.Summary.capture_curve`): the percentage of the opponents
+    removed by each step, one panel per scenario, one line per policy, to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(s.scenario for s in summaries if s.capture_curve))
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.5 * len(scenarios), 3.6), squeeze=False)
+    for ax, scenario in zip(axes[0], scenarios):
+        for s in (s for s in summaries if s.scenario == scenario and s.capture_curve):
+            ax.plot(np.arange(1, len(s.capture_curve) + 1), s.capture_curve, label=s.policy)
+        ax.set_title(scenario)
+        ax.set_xlabel("step")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("opponents removed by then (%)")
+    axes[0][-1].legend(fontsize=8)
+    return _save(fig, path)
+
+
 def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], n_grid: int = 100):
     """``(steps, mean, low, high)`` of several seeds' curves on a common grid, where every seed has data; the band
     is the range over the seeds."""

@@ -31,11 +31,13 @@ class Episodes:
     opponents: np.ndarray | None = None
     capture_steps: np.ndarray | None = None
     timeouts: np.ndarray | None = None
+    capture_times: np.ndarray | None = None
+    """The step (1-based) of every removal of the counted episodes, for the time-to-capture curve."""
 
     def outcome_kwargs(self) -> dict[str, np.ndarray | None]:
         """The arguments of :func:`~rgr_cli.stats.summarize` beyond returns, lengths and successes."""
         return dict(caught=self.caught, opponents=self.opponents, capture_steps=self.capture_steps,
-                    timeouts=self.timeouts)
+                    timeouts=self.timeouts, capture_times=self.capture_times)
 
 
 def episode_targets(n_episodes: int, n_games: int) -> np.ndarray:
@@ -62,6 +64,8 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
     # Per game in progress: opponents removed so far, and the sum of the steps at which they were.
     caught_now, steps_now, t_now = (np.zeros(n_games, dtype=np.int64) for _ in range(3))
     returns, lengths, successes, caught, opponents, capture_steps, timeouts = [], [], [], [], [], [], []
+    times_now: list[list[int]] = [[] for _ in range(n_games)]  # the steps of this episode's removals, per game
+    capture_times: list[int] = []
     obs = venv.reset()
     if max_steps is None:
         max_steps = 10_000 * max(1, int(targets.max(initial=0)))
@@ -76,6 +80,8 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
         t_now += 1
         caught_now += captures
         steps_now += captures * t_now
+        for game in np.flatnonzero(captures).tolist():
+            times_now[game] += [int(t_now[game])] * int(captures[game])
         for game in np.flatnonzero(dones[::n_agents]).tolist():
             info = firsts[game]
             if counts[game] < targets[game]:
@@ -88,11 +94,14 @@ def run_episodes(venv, act: Act, n_episodes: int, n_agents: int, max_steps: int 
                 opponents.append(int(caught_now[game]) + int(info.get("opponents_alive", 0)))
                 capture_steps.append(int(steps_now[game]))
                 timeouts.append(bool(info.get("TimeLimit.truncated", False)))
+                capture_times += times_now[game]
                 counts[game] += 1
             caught_now[game] = steps_now[game] = t_now[game] = 0
+            times_now[game] = []
     return Episodes(np.asarray(returns), np.asarray(lengths), np.asarray(successes, dtype=bool),
                     np.asarray(caught, dtype=np.int64), np.asarray(opponents, dtype=np.int64),
-                    np.asarray(capture_steps, dtype=np.int64), np.asarray(timeouts, dtype=bool))
+                    np.asarray(capture_steps, dtype=np.int64), np.asarray(timeouts, dtype=bool),
+                    np.asarray(capture_times, dtype=np.int64))
 
 
 def render_episode(venv, act: Act, renderer: EpisodeRenderer | None = None,

@@ -7,7 +7,7 @@ MR and EL use Student-t intervals of the mean; SR uses the Wilson score interval
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from statistics import NormalDist
 
 import numpy as np
@@ -87,6 +87,9 @@ class Summary:
     """Percentage of episodes that reached the time limit without the learner's side winning."""
     losses: float = math.nan
     """Percentage of episodes that the other side ended by winning (a breach, or every prey caught)."""
+    capture_curve: list[float] = field(default_factory=list)
+    """The time-to-capture curve: entry ``t - 1`` is the percentage of the opponents removed by step ``t``, up to the
+    longest episode (the JSON records hold it; the CSV leaves it out)."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -105,6 +108,7 @@ def summarize(
     opponents=None,
     capture_steps=None,
     timeouts=None,
+    capture_times=None,
 ) -> Summary:
     """Summarise per-episode returns, lengths and success flags, and, when given (see
     :class:`~rgr_cli.rollout.Episodes`), the opponents removed, the steps of their removals and the time-outs."""
@@ -127,6 +131,10 @@ def summarize(
             timeouts=100 * float(np.mean(timeouts & ~successes)) if successes.size else math.nan,
             losses=100 * float(np.mean(~timeouts & ~successes)) if successes.size else math.nan,
         )
+        if capture_times is not None and lengths.size:
+            removed_by = np.cumsum(np.bincount(np.asarray(capture_times, np.int64), minlength=int(lengths.max()) + 1))
+            total = max(float(opponents.sum()), 1.0)
+            outcomes["capture_curve"] = [round(100 * float(c) / total, 3) for c in removed_by[1:]]
     return Summary(
         policy=policy, method=method, task=task, scenario=scenario, episodes=int(successes.size),
         mr=mr, mr_ci=mr_ci, sr=100 * sr, sr_low=100 * low, sr_high=100 * high, el=el, el_ci=el_ci,

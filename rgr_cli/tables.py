@@ -102,21 +102,22 @@ def _atomic_write(path: Path, text: str) -> None:
 def write_results(summaries: Sequence[Summary], out_dir: str | os.PathLike, markdown: str,
                   stem: str = "results") -> dict[str, Path]:
     """Write ``{stem}.md``, ``{stem}.csv`` and ``{stem}.json`` to ``out_dir``; return their paths."""
-    return write_records([s.as_dict() for s in summaries], [f.name for f in fields(Summary)], out_dir, markdown,
+    columns = [f.name for f in fields(Summary) if f.name != "capture_curve"]
+    return write_records([s.as_dict() for s in summaries], columns, out_dir, markdown,
                          stem)
 
 
 def write_records(records: Sequence[dict], columns: Sequence[str], out_dir: str | os.PathLike, markdown: str,
                   stem: str) -> dict[str, Path]:
-    """Write the table ``markdown`` to ``{stem}.md`` and the flat ``records`` to ``{stem}.csv`` (``columns``) and
-    ``{stem}.json`` (NaN as null) in ``out_dir``, each atomically; return their paths."""
+    """Write the table ``markdown`` to ``{stem}.md``, the ``columns`` of the ``records`` to ``{stem}.csv`` and the
+    whole records to ``{stem}.json`` (NaN as null) in ``out_dir``, each atomically; return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out / f"{stem}.md", "csv": out / f"{stem}.csv", "json": out / f"{stem}.json"}
     _atomic_write(paths["markdown"], markdown + "\n")
     tmp = paths["csv"].with_name(f".{stem}.csv.tmp-{os.getpid()}")
     with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(columns))
+        writer = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
         writer.writeheader()
         writer.writerows(records)
     os.replace(tmp, paths["csv"])

@@ -171,3 +171,28 @@ def test_bad_arena_options_exit_with_one_line(run_main, argv, reason):
         status, err = run_main(main, [*extra, *argv])
         lines = err.strip().splitlines()
         assert status == 2 and len(lines) == 1 and reason in lines[0], err
+
+
+def test_the_time_to_capture_curve_ends_at_the_catch_rate():
+    from rgr_cli.stats import summarize
+
+    # Two episodes of 2 opponents: removals at steps 3 and 5 in the first, one at step 2 in the second (of 6 steps).
+    s = summarize("p", "m", "predator-prey", "2v2", [1.0, 0.5], [5, 6], [True, False], caught=[2, 1],
+                  opponents=[2, 2], capture_steps=[8, 2], timeouts=[False, True], capture_times=[3, 5, 2])
+    assert s.capture_curve == [0.0, 25.0, 50.0, 50.0, 75.0, 75.0]
+    assert s.capture_curve[-1] == s.catch_rate and s.time_to_capture == pytest.approx(10 / 3)
+
+
+def test_evaluate_writes_the_time_to_capture_curves(run_main, tmp_path):
+    import json
+
+    import evaluate
+
+    status, err = run_main(evaluate.main, ["--task", "predator-prey", "--episodes", "6", "--n-envs", "3",
+                                           "--out-dir", str(tmp_path)])
+    assert status == 0, err
+    rows = json.loads((tmp_path / "results.json").read_text())
+    greedy = next(r for r in rows if r["policy"] == "Greedy (scripted)")
+    assert greedy["capture_curve"][-1] == pytest.approx(greedy["catch_rate"], abs=1e-3)  # rounded to 3 places
+    assert (tmp_path / "time_to_capture.png").stat().st_size > 0
+    assert "capture_curve" not in (tmp_path / "results.csv").read_text().splitlines()[0]
