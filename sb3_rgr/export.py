@@ -80,7 +80,7 @@ def export_onnx(model, path: str | Path, metadata: dict[str, str] | None = None,
     policy = getattr(model, "policy", model).to("cpu").eval()
     keys = input_keys(policy)
     example = example_observation(policy.observation_space)
-    tables = tuple(th.as_tensor(example[k]) for k in keys)
+    tables = tuple(th.as_tensor(example[k], device="cpu") for k in keys)
     axes = {layout.SELF: {0: "rows"}}
     for key, mask_key, name in ((layout.ALLIES, layout.ALLIES_MASK, "allies"),
                                 (layout.OPPONENTS, layout.OPPONENTS_MASK, "opponents"),
