@@ -168,7 +168,7 @@ class PPOOptions:
     learning_rate: float = _TUNED.learning_rate
     """Adam learning rate."""
     lr_schedule: Literal["constant", "linear"] = _TUNED.lr_schedule
-    """linear: held until --lr-decay-from of each stage, then linearly down to 0."""
+    """linear: held to --lr-decay-from, then down to 0."""
     lr_decay_from: float = _TUNED.lr_decay_from
     """Fraction of each stage where the linear decay starts."""
     n_minibatches: int = _TUNED.n_minibatches
@@ -233,8 +233,10 @@ class CurriculumOptions:
     """Env steps of each stage, comma-separated (wins over the other budgets)."""
     stage_learning_rates: str = ""
     """Learning rate of each stage, comma-separated (empty: --learning-rate)."""
+    stage_sensing_ranges: str = ""
+    """Sensing range per stage, comma-separated (none: all)."""
     stage_until_success: float | None = None
-    """End a stage once the rolling success rate of 100 episodes reaches this fraction."""
+    """End a stage at this rolling success rate (100 episodes)."""
     start_stage: int = 1
     """Begin at this stage (1-based; --init-from: the rest)."""
     rank_scenarios: str = ""
@@ -312,11 +314,12 @@ CPU_CURRICULA: dict[str, dict[str, str | int]] = {
                               opponent_summary="lstm"),
 }
 
-# Predator-prey swarms (docs/swarms.md): 5v2's density in arenas that grow with the teams, a sensing range of 2 and the
-# local frame, the default run's first stage, then short mixed stages on bigger teams, rank 1 keeping 5v2.
+# Predator-prey swarms (docs/swarms.md): 5v2's density in arenas that grow with the teams and the local frame; the
+# default run's first stage in full view, then short mixed stages on bigger teams within a sensing range of 2, rank 1
+# keeping 5v2 (docs/decisions/0035-swarm-full-view-first.md).
 SWARM: dict[str, str | int | float] = dict(
     curriculum="5v2,20v8+5v2,50v20+5v2", stage_steps="1600000,307200,102400", stage_learning_rates="1e-3,3e-4,3e-4",
-    workers=2, density=1.0, frame="local", sensing_range=2.0,
+    workers=2, density=1.0, frame="local", stage_sensing_ranges="none,2,2",
 )
 
 PRESETS: dict[str, dict] = {
@@ -335,7 +338,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "reward", "critic", "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps",
     "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates", "learn", "opponent_policy",
-    "self_play", "density", "frame", "sensing_range",
+    "self_play", "density", "frame", "sensing_range", "stage_sensing_ranges",
 )
 
 REMOVED_OPTIONS: dict[str, object] = {"clock": False, "shaping_gamma": None, "critic_view": "policy"}
@@ -633,6 +636,13 @@ def validate_train(args: TrainArgs) -> None:
         _finite("comm-range", args.comm_range)
         _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")
     validate_arena(args.task, args.density, args.sensing_range)
+    if args.stage_sensing_ranges:
+        ranges = parse_stage_sensing_ranges(args.stage_sensing_ranges)
+        _require(args.sensing_range is None, "give --sensing-range or --stage-sensing-ranges, not both")
+        _require(len(ranges) == len(stages), f"--stage-sensing-ranges gives {len(ranges)} ranges for {len(stages)} "
+                                             f"stages ({args.stage_sensing_ranges!r})")
+        for value in ranges:
+            validate_arena(args.task, None, value)
 
 
 def settings_of(args: TrainArgs) -> recipes.Settings:
@@ -641,10 +651,29 @@ def settings_of(args: TrainArgs) -> recipes.Settings:
     return recipes.Settings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(recipes.Settings)})
 
 
-def env_options(args: TrainArgs) -> dict:
-    """The task options of a run's games beside the scenario, limit and reward (``make_env``'s ``options``):
-    ``--density`` and the observation's options (:func:`sb3_rgr.recipes.env_options`)."""
-    options = recipes.env_options(settings_of(args))
+def parse_stage_sensing_ranges(text: str) -> list[float | None]:
+    """``"none,2,2"`` -> ``[None, 2.0, 2.0]``; an empty string gives an empty list."""
+    try:
+        return [None if part.strip().lower() == "none" else float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise CLIError(f"cannot read --stage-sensing-ranges {text!r}; write numbers or none, comma-separated") from None
+
+
+def sensing_range_at(args: TrainArgs, stage: int | None = None) -> float | None:
+    """The sensing range of curriculum stage ``stage`` (0-based; ``None``: the last, the one a run's final model
+    plays): ``--stage-sensing-ranges``, else ``--sensing-range``."""
+    ranges = parse_stage_sensing_ranges(args.stage_sensing_ranges)
+    if not ranges:
+        return args.sensing_range
+    return ranges[-1 if stage is None else stage]
+
+
+def env_options(args: TrainArgs, stage: int | None = None) -> dict:
+    """The task options of a run's games in curriculum stage ``stage`` (0-based; ``None``: the last) beside the
+    scenario, limit and reward (``make_env``'s ``options``): ``--density`` and the observation's options
+    (:func:`sb3_rgr.recipes.env_options`, with the stage's sensing range)."""
+    settings = dataclasses.replace(settings_of(args), sensing_range=sensing_range_at(args, stage))
+    options = recipes.env_options(settings)
     if args.density is not None:
         options["density"] = args.density
     return options

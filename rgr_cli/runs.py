@@ -267,7 +267,8 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
             recorded = args_from_record(state.get("args", {}))
         except CLIError as exc:
             raise CLIError(f"{path}: {exc}") from None
-        max_cycles, side, options = recorded.max_cycles, recorded.learn, env_options(recorded)
+        max_cycles, side = recorded.max_cycles, recorded.learn
+        options = env_options(recorded, state.get("stage"))  # a curriculum stage's file plays that stage's games
         if task not in ("auto", run_task):
             raise CLIError(f"{path} was trained on {run_task}, not {task}")
     else:

@@ -240,7 +240,7 @@ class Trainer:
         local = dataclasses.replace(args, n_envs=args.n_envs // self.world)
         mine = rank_scenario(args, s, self.rank)
         env = make_env(args.task, mine, local.n_envs, seed, args.max_cycles, args.backend, reward=reward_of(args),
-                       gamma=args.gamma, **side_kwargs(args, seed), **env_options(args))
+                       gamma=args.gamma, **side_kwargs(args, seed), **env_options(args, s))
         if resuming:
             from sb3_rgr import RGRPPO
 
@@ -371,7 +371,7 @@ class Trainer:
         note = f"update {self.state.updates} · {self.state.steps:,} env steps"
         record_episode_gif(
             lambda: make_env(args.task, scenario, 1, args.seed + self.state.updates, args.max_cycles,
-                             **side_kwargs(args), **env_options(args)),
+                             **side_kwargs(args), **env_options(args, self.state.stage)),
             [(METHOD_LABELS[args.method], model_policy(model))], path, note=note,
         )
         self.tracker.log_gif(path, self.state.steps, caption=f"{METHOD_LABELS[args.method]} {scenario}, {note}")

@@ -133,14 +133,18 @@ def test_the_swarm_preset_parses_and_a_tiny_version_trains_and_evaluates(tmp_pat
     import train
     from rgr_cli.parsing import parse_train
 
+    from rgr_cli.config import env_options
+
     args = parse_train(["--preset", "cpu-swarm"]).args
-    assert (args.density, args.frame, args.sensing_range, args.curriculum) == (1.0, "local", 2.0,
-                                                                              "5v2,20v8+5v2,50v20+5v2")
+    assert (args.density, args.frame, args.stage_sensing_ranges, args.curriculum) == (
+        1.0, "local", "none,2,2", "5v2,20v8+5v2,50v20+5v2")
+    assert [env_options(args, s).get("sensing_range") for s in (0, 1, 2, None)] == [None, 2.0, 2.0, 2.0]
     run = tmp_path / "swarm"
     status, err = run_main(train.main, [
         "--preset", "cpu-swarm", "--curriculum", "2v1,4v2+2v1", "--stage-steps", "64,32", "--stage-learning-rates",
-        "1e-3,3e-4", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16", "--n-hops", "1", "--n-minibatches", "2",
-        "--eval-episodes", "4", "--eval-envs", "2", "--no-progress", "--run-dir", str(run)])
+        "1e-3,3e-4", "--stage-sensing-ranges", "none,2", "--n-envs", "4", "--n-steps", "8", "--hidden-dim", "16",
+        "--n-hops", "1", "--n-minibatches", "2", "--eval-episodes", "4", "--eval-envs", "2", "--no-progress",
+        "--run-dir", str(run)])
     assert status == 0, err
     status, err = run_main(evaluate.main, [str(run), "--scenarios", "6v3", "--episodes", "4", "--n-envs", "2",
                                            "--out-dir", str(tmp_path / "eval")])
@@ -153,6 +157,8 @@ def test_the_swarm_preset_parses_and_a_tiny_version_trains_and_evaluates(tmp_pat
     from rgr_cli.runs import resolve_policy
 
     assert resolve_policy(str(run)).env_options == {"density": 1.0, "sensing_range": 2.0, "wall_view": 2.0}
+    # The first stage's file plays its own stage's games: in full view.
+    assert resolve_policy(str(run / "stages" / "stage1_2v1.zip")).env_options == {"density": 1.0, "wall_view": 2.0}
 
 
 @pytest.mark.parametrize("argv, reason", [
@@ -196,3 +202,17 @@ def test_evaluate_writes_the_time_to_capture_curves(run_main, tmp_path):
     assert greedy["capture_curve"][-1] == pytest.approx(greedy["catch_rate"], abs=1e-3)  # rounded to 3 places
     assert (tmp_path / "time_to_capture.png").stat().st_size > 0
     assert "capture_curve" not in (tmp_path / "results.csv").read_text().splitlines()[0]
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["--curriculum", "5v2,7v3", "--stage-sensing-ranges", "2"], "gives 1 ranges for 2 stages"),
+    (["--curriculum", "5v2,7v3", "--stage-sensing-ranges", "none,0"], "--sensing-range must be > 0, got 0.0"),
+    (["--curriculum", "5v2,7v3", "--stage-sensing-ranges", "none,far"], "write numbers or none"),
+    (["--sensing-range", "2", "--stage-sensing-ranges", "2"], "not both"),
+])
+def test_bad_stage_sensing_ranges_exit_with_one_line(run_main, argv, reason):
+    import train
+
+    status, err = run_main(train.main, argv)
+    lines = err.strip().splitlines()
+    assert status == 2 and len(lines) == 1 and reason in lines[0], err

@@ -49,11 +49,12 @@ def test_every_model_loads_and_wins_on_its_scenario(path):
         # The opponents' side against the greedy team, above that side's random moves in its own return (learned
         # attackers may win no game: they can keep out of reach until the time limit, a draw).
         trained, rand = evaluate(ref.task, [ref.trained_on], [ref], ["random"], EPISODES, 25, seed=10_000,
-                                 max_cycles=ref.max_cycles, learner=ref.side)
+                                 max_cycles=ref.max_cycles, learner=ref.side, env_options=ref.env_options)
         assert trained.mr > rand.mr and trained.sr >= rand.sr, (trained.mr, rand.mr, trained.sr, rand.sr)
         return
+    # Both teams play the file's games: a swarm file's arena grows with the teams and its agents sense within a range.
     trained, greedy = evaluate(ref.task, [ref.trained_on], [ref], ["greedy"], EPISODES, 25, seed=10_000,
-                               max_cycles=ref.max_cycles)
+                               max_cycles=ref.max_cycles, env_options=ref.env_options)
     assert trained.episodes == greedy.episodes == EPISODES
     assert trained.sr >= 50.0, trained.sr
     if ref.method != "transfer":

@@ -139,7 +139,8 @@ def run_evaluations(evaluations: Sequence[Sequence[Any]], run_dir: Path) -> None
         policy = runs.resolve_policy(str(model))
         summaries = evaluate(args.task, parse_scenarios(evaluation.scenarios), [policy], (), episodes,
                              args.eval_envs, seed=TEST_SEED, max_cycles=args.max_cycles,
-                             device=resolve_device(args.device), env_options=env_options(args))
+                             device=resolve_device(args.device),
+                             env_options=env_options(args, evaluation.stage - 1))
         title = f"{args.task}, stage {evaluation.stage} model of {run_dir.name}, {episodes} test episodes (95% CI)"
         table = generalization_table(summaries, title) if len(summaries) > 1 else results_table(summaries, title)
         write_results(summaries, run_dir / runs.EVAL, table, stem=evaluation.name)
