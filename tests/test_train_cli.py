@@ -370,7 +370,7 @@ def test_the_archived_study_trials_and_shipped_models_read_as_this_version(tmp_p
         args = runs.load_config(path.parent)[0]
         assert args.critic == "mlp" and args.preset in ("none", "cpu-predator-prey", "cpu-defender-attacker")
     models = sorted((ROOT / "models").glob("*.zip"))
-    assert len(models) == 16
+    assert len(models) == 17
     for path in models:
         assert args_from_record(trainer_state(path)["args"]).critic == "mlp"
 
