@@ -131,9 +131,8 @@ def test_the_individual_potential_is_flat_beyond_the_sensing_range():
 def test_the_swarm_preset_parses_and_a_tiny_version_trains_and_evaluates(tmp_path, run_main):
     import evaluate
     import train
-    from rgr_cli.parsing import parse_train
-
     from rgr_cli.config import env_options
+    from rgr_cli.parsing import parse_train
 
     args = parse_train(["--preset", "cpu-swarm"]).args
     assert (args.density, args.frame, args.stage_sensing_ranges, args.curriculum) == (
