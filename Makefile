@@ -15,7 +15,7 @@ train: $(VENV)/.installed
 	$(PY) train.py
 
 # Four workers on two cores: the slow tests wait on child processes (train.py, Ray trials, kills and resumes) for
-# much of their time, so extra workers fill the idle core (fresh clones: 623 tests in 6.7 min with -n 4, 608 in 7.0 with -n 3).
+# much of their time, so extra workers fill the idle core (a fresh clone: 657 tests in 6.2 min with -n 4).
 test: $(VENV)/.installed
 	WANDB_MODE=disabled $(PY) -m pytest -q -n 4
 

@@ -128,6 +128,7 @@ def test_the_individual_potential_is_flat_beyond_the_sensing_range():
     assert far[0, 0] == far[0, 1] == -10.0  # an opponent out of sight neither pays nor costs
 
 
+@pytest.mark.slow
 def test_the_swarm_preset_parses_and_a_tiny_version_trains_and_evaluates(tmp_path, run_main):
     import evaluate
     import train

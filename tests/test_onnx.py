@@ -61,6 +61,7 @@ def test_a_shipped_lstm_policy_exports_exactly(tmp_path):
     _predict_and_onnx_agree(model, path, "defender-attacker", [(3, 5), (1, 1), (7, 10)], steps=8)
 
 
+@pytest.mark.slow
 def test_the_player_runs_without_torch(tmp_path):
     model = RGRPPO.load(ROOT / "models" / "predator-prey_cpf-rgr_5v2.zip", device="cpu")
     path = export_onnx(model, tmp_path / "pp.onnx", metadata={"task": "predator-prey", "plays_team": "true",
