@@ -305,12 +305,14 @@ class BatchedTask:
             mate_mask = self._in_range(mates, mate_mask)
             agents_mask = self._in_range(agents, agents_mask)
         mates[mate_mask.reshape(-1) == 0] = 0.0
-        agents[agents_mask.reshape(-1) == 0] = 0.0
         agents = agents.reshape(E * M, N, self.entity_dim)
+        if self.config.sensing_range is not None:
+            agents[agents_mask == 0] = 0.0
         self._wall_columns(own, self.opp_pos[envs])
         removed = np.flatnonzero(~observer)
         if removed.size:
             own[removed] = 0.0
+            agents[removed] = 0.0
         team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
             layout.SELF: own,

@@ -131,7 +131,8 @@ def test_torchrun_launches_the_same_run_as_spawned_workers(tmp_path):
     assert spawned.returncode == 0, spawned.stderr
     root = Path(__file__).resolve().parents[1]
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "train.py"]
-    launched = subprocess.run([*torchrun, *_without_workers(common), "--run-dir", str(tmp_path / "launched")],
+    at = common.index("--workers")  # TINY's one worker: the launcher's two processes are the workers
+    launched = subprocess.run([*torchrun, *common[:at], *common[at + 2:], "--run-dir", str(tmp_path / "launched")],
                               cwd=root, capture_output=True, text=True, timeout=240,
                               env={**_launcher_env(), "WANDB_MODE": "disabled"})
     assert launched.returncode == 0, launched.stderr
@@ -140,18 +141,6 @@ def test_torchrun_launches_the_same_run_as_spawned_workers(tmp_path):
     b = model_data(tmp_path / "launched" / "model.zip")["policy"]
     assert a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a)  # same seeds, same ranks: same bits
     assert json.loads((tmp_path / "launched" / "config.json").read_text())["args"]["workers"] == 2
-
-
-def _without_workers(argv: list[str]) -> list[str]:
-    out, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == "--workers":
-            skip = True
-        else:
-            out.append(arg)
-    return out
 
 
 def _launcher_env() -> dict[str, str]:
