@@ -17,7 +17,7 @@ from .evaluation import evaluate
 from .model import frozen_policy
 from .runs import PolicyRef
 from .stats import Summary
-from .tables import _markdown, fmt_sr, write_records
+from .tables import _markdown, fmt_caught, fmt_sr, write_records
 
 
 @dataclass(frozen=True)
@@ -102,11 +102,9 @@ def cross_play_tables(cells: Sequence[Cell], title: str) -> str:
     if task == "defender-attacker":
         parts.append(_matrix(cells, "Breaches %: an attacker reached the base", lambda s: _pct(s.losses)))
         parts.append(_matrix(cells, "Time-outs %", lambda s: _pct(s.timeouts)))
-        parts.append(_matrix(cells, "Attackers eliminated % (mean per game)",
-                             lambda s: f"{_pct(s.catch_rate)} ± {_pct(s.catch_ci)}"))
+        parts.append(_matrix(cells, "Attackers eliminated % (mean per game) [95% bootstrap CI]", fmt_caught))
     else:
-        parts.append(_matrix(cells, "Catch rate %: prey caught per prey", lambda s: f"{_pct(s.catch_rate)} ± "
-                             f"{_pct(s.catch_ci)}"))
+        parts.append(_matrix(cells, "Catch rate %: prey caught per prey [95% bootstrap CI]", fmt_caught))
         parts.append(_matrix(cells, "Mean time to capture (steps, per prey caught)",
                              lambda s: "-" if math.isnan(s.time_to_capture) else f"{s.time_to_capture:.1f}"))
     return "\n\n".join(parts)

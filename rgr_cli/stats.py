@@ -1,7 +1,9 @@
 """Evaluation statistics: MR, SR and EL of a set of test episodes with 95% confidence intervals.
 
 MR and EL use Student-t intervals of the mean; SR uses the Wilson score interval, which stays inside
-[0, 1] and is sensible at SR = 0 % or 100 % where the normal interval collapses to a point.
+[0, 1] and is sensible at SR = 0 % or 100 % where the normal interval collapses to a point. The catch rate (a
+mean of per-episode fractions, bounded and piled up near 100 % on big teams) uses a percentile bootstrap over the
+episodes, which stays inside the values' range where a t interval would cross 100 %.
 """
 
 from __future__ import annotations
@@ -47,6 +49,31 @@ def mean_ci(values) -> tuple[float, float]:
     return mean, t_quantile(x.size - 1) * sem
 
 
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+
+
+def bootstrap_ci(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
+    """The 95% percentile-bootstrap interval ``(low, high)`` of the mean of ``values``: the episodes are resampled
+    with replacement ``resamples`` times from a fixed seed, so one set of episodes always gets the same interval
+    (``nan`` for fewer than two values).
+
+    :param values: one value per episode
+    :param resamples: bootstrap resamples
+    :param seed: seed of the resampling
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.size < 2:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    # Counts per value instead of index arrays: (resamples, n) small integers, the same law as resampled indices.
+    counts = rng.multinomial(x.size, np.full(x.size, 1.0 / x.size), size=resamples)
+    means = counts @ x / x.size
+    tail = 100 * (1 - CONFIDENCE) / 2
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return float(low), float(high)
+
+
 def wilson(successes: int, n: int) -> tuple[float, float, float]:
     """Success fraction and its 95% Wilson score interval ``(p, low, high)``."""
     if n <= 0:
@@ -80,7 +107,9 @@ class Summary:
     trained_on: str = ""
     catch_rate: float = math.nan
     """Percentage of the task's opponents removed (prey caught, attackers eliminated), the mean over episodes."""
-    catch_ci: float = math.nan
+    catch_low: float = math.nan
+    catch_high: float = math.nan
+    """The 95% percentile-bootstrap interval of :attr:`catch_rate` over the episodes (:func:`bootstrap_ci`)."""
     time_to_capture: float = math.nan
     """Mean step at which a removed opponent was removed (1-based), over every removal."""
     timeouts: float = math.nan
@@ -123,10 +152,12 @@ def summarize(
     if caught is not None and opponents is not None and capture_steps is not None and timeouts is not None:
         caught, opponents = np.asarray(caught, np.float64), np.asarray(opponents, np.float64)
         timeouts = np.asarray(timeouts, dtype=bool)
-        rate, rate_ci = mean_ci(100 * caught / np.maximum(opponents, 1))
+        per_episode = 100 * caught / np.maximum(opponents, 1)
+        rate_low, rate_high = bootstrap_ci(per_episode)
         removed = caught.sum()
         outcomes = dict(
-            catch_rate=rate, catch_ci=rate_ci,
+            catch_rate=float(per_episode.mean()) if per_episode.size else math.nan,
+            catch_low=rate_low, catch_high=rate_high,
             time_to_capture=float(np.sum(capture_steps) / removed) if removed else math.nan,
             timeouts=100 * float(np.mean(timeouts & ~successes)) if successes.size else math.nan,
             losses=100 * float(np.mean(~timeouts & ~successes)) if successes.size else math.nan,

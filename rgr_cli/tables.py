@@ -32,8 +32,13 @@ def fmt_el(s: Summary) -> str:
 
 
 def fmt_caught(s: Summary) -> str:
-    """The catch rate (opponents removed per opponent) with its 95% interval, ``n/a`` where it was not counted."""
-    return "n/a" if math.isnan(s.catch_rate) else _pm(s.catch_rate, s.catch_ci, 1)
+    """The catch rate (opponents removed per opponent) with its 95% bootstrap interval, ``n/a`` where it was not
+    counted."""
+    if math.isnan(s.catch_rate):
+        return "n/a"
+    if math.isnan(s.catch_low):
+        return f"{s.catch_rate:.1f}"
+    return f"{s.catch_rate:.1f} [{s.catch_low:.1f}, {s.catch_high:.1f}]"
 
 
 def fmt_sr(s: Summary) -> str:
@@ -66,7 +71,7 @@ def results_table(summaries: Sequence[Summary], title: str | None = None) -> str
             rows.append([f"N^a={n}, N^o={m}" if first else "", s.policy, fmt_mr(s), fmt_sr(s), fmt_caught(s),
                          fmt_el(s), str(s.episodes)])
             first = False
-    header = ["Scenario", "Method", "Mean Reward (MR)", "Success Rate % (SR) [95% CI]", "Caught %",
+    header = ["Scenario", "Method", "Mean Reward (MR)", "Success Rate % (SR) [95% CI]", "Caught % [95% CI]",
               "Episode Length (EL)", "Episodes"]
     table = _markdown(header, rows)
     return f"{title}\n\n{table}" if title else table

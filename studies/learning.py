@@ -3,8 +3,10 @@
 Every run is the real `train.py` (its embedded default unless options are passed after `--`), in its own process,
 `--parallel` at a time; each ends with train.py's own evaluation (1000 test episodes by default, the same seeded
 episodes for every run, with the greedy and random teams). The script prints one row per run (SR with its 95 %
-interval, EL, MR, wall time), the mean over seeds per method, whether each run meets `--target-sr`, and writes
-`summary.md` and `curves.png` (training SR against env steps, one line per run) under the root folder.
+interval, EL, MR, wall time, the env steps its rolling training SR took to reach `--threshold` and that count
+against the MLP method's run of the same seed), the mean over seeds per method, whether each run meets
+`--target-sr`, and writes `summary.md` and `curves.png` (training SR against env steps, one line per run) under
+the root folder.
 
     python studies/learning.py --seeds 0 1 2                                   # CPF-RGR pp 5v2, the default run
     python studies/learning.py --task defender-attacker --target-sr 90
@@ -50,6 +52,18 @@ def wall_seconds(folder: Path) -> float | None:
     return end.stat().st_mtime - start.stat().st_mtime if start.is_file() and end.is_file() else None
 
 
+def steps_to(folder: Path, threshold: float) -> int | None:
+    """The env steps at the first update whose rolling training SR (the last 100 episodes) reached ``threshold``
+    (``None``: never, or no progress log)."""
+    from rgr_cli.plots import run_curves
+
+    curve = run_curves(folder).get("rollout/success_rate")
+    if curve is None:
+        return None
+    hits = np.flatnonzero(curve[1] >= threshold)
+    return int(curve[0][hits[0]]) if hits.size else None
+
+
 def results_of(folder: Path) -> list[dict] | None:
     path = folder / "eval" / "results.json"
     return json.loads(path.read_text()) if path.is_file() else None
@@ -63,6 +77,8 @@ def main() -> int:
     parser.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--root", default="runs/learning", help="where the run folders go")
     parser.add_argument("--target-sr", type=float, default=95.0, help="SR (%%) every run should reach")
+    parser.add_argument("--threshold", type=float, default=0.9,
+                        help="rolling training SR (0-1) whose first env step the table gives")
     parser.add_argument("--fresh", action="store_true", help="retrain runs that already have an evaluation")
     parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate the finished runs")
     parser.add_argument("extra", nargs="*", help="train.py options, after --")
@@ -92,8 +108,9 @@ def main() -> int:
                 print(f"done {key[0]} seed {key[1]}: exit {proc.returncode}", flush=True)
 
     lines = [f"{args.task}: train.py {' '.join(args.extra) or '(default run)'}; {describe()}", "",
-             "| method | seed | SR % [95% CI] | EL | MR | wall min | SR >= target |",
-             "|---|---|---|---|---|---|---|"]
+             f"| method | seed | SR % [95% CI] | EL | MR | wall min | SR >= target | env steps to training SR "
+             f"{args.threshold:g} | vs mlp |",
+             "|---|---|---|---|---|---|---|---:|---:|"]
     greedy = None
     per_method: dict[str, list[dict]] = {}
     for method, seed in jobs:
@@ -106,15 +123,19 @@ def main() -> int:
         per_method.setdefault(method, []).append(row)
         wall = wall_seconds(run_dir(root, args.task, method, seed))
         ok = "yes" if row["sr"] >= args.target_sr else "no"
+        reached = steps_to(run_dir(root, args.task, method, seed), args.threshold)
+        mlp = steps_to(run_dir(root, args.task, "mlp", seed), args.threshold)
+        ratio = f"{reached / mlp:.2f}x" if reached and mlp and method != "mlp" else ""
         lines.append(f"| {method} | {seed} | {row['sr']:.1f} [{row['sr_low']:.1f}, {row['sr_high']:.1f}] | "
-                     f"{row['el']:.1f} | {row['mr']:.2f} | {'' if wall is None else f'{wall / 60:.1f}'} | {ok} |")
+                     f"{row['el']:.1f} | {row['mr']:.2f} | {'' if wall is None else f'{wall / 60:.1f}'} | {ok} | "
+                     f"{'never' if reached is None else f'{reached:,}'} | {ratio} |")
     for method, rows in per_method.items():
         lines.append(f"| {method} | mean of {len(rows)} | {np.mean([r['sr'] for r in rows]):.1f} | "
                      f"{np.mean([r['el'] for r in rows]):.1f} | {np.mean([r['mr'] for r in rows]):.2f} | | "
-                     f"{sum(r['sr'] >= args.target_sr for r in rows)}/{len(rows)} |")
+                     f"{sum(r['sr'] >= args.target_sr for r in rows)}/{len(rows)} | | |")
     if greedy is not None:
         lines.append(f"| greedy (scripted) | - | {greedy['sr']:.1f} [{greedy['sr_low']:.1f}, {greedy['sr_high']:.1f}]"
-                     f" | {greedy['el']:.1f} | {greedy['mr']:.2f} | | |")
+                     f" | {greedy['el']:.1f} | {greedy['mr']:.2f} | | | | |")
     table = "\n".join(lines)
     print(table)
     (root / f"{args.task}__summary.md").write_text(table + "\n")

@@ -189,6 +189,26 @@ def test_the_time_to_capture_curve_ends_at_the_catch_rate():
     assert s.capture_curve[-1] == s.catch_rate and s.time_to_capture == pytest.approx(10 / 3)
 
 
+def test_the_catch_rate_interval_is_a_bootstrap_that_stays_inside_the_values():
+    from rgr_cli.stats import bootstrap_ci, summarize
+
+    rng = np.random.default_rng(3)
+    # 1000 episodes of 40 prey with nearly every prey caught: a t interval would reach past 100 %.
+    caught = np.minimum(40, rng.poisson(39.9, size=1000))
+    s = summarize("p", "m", "predator-prey", "100v40", np.zeros(1000), np.full(1000, 50), caught == 40,
+                  caught=caught, opponents=np.full(1000, 40), capture_steps=caught * 10,
+                  timeouts=caught < 40)
+    assert s.catch_low < s.catch_rate < s.catch_high <= 100.0
+    assert (s.catch_low, s.catch_high) == bootstrap_ci(100 * caught / 40)  # the same episodes, the same interval
+    # The percentile bootstrap of a mean of 1000 draws sits close to the normal interval where that one is valid.
+    x = rng.normal(10.0, 2.0, size=1000)
+    low, high = bootstrap_ci(x)
+    half = 1.96 * x.std(ddof=1) / np.sqrt(x.size)
+    assert low == pytest.approx(x.mean() - half, abs=0.02) and high == pytest.approx(x.mean() + half, abs=0.02)
+    assert bootstrap_ci([100.0] * 5) == (100.0, 100.0)
+    assert all(np.isnan(v) for v in bootstrap_ci([50.0]))
+
+
 def test_evaluate_writes_the_time_to_capture_curves(run_main, tmp_path):
     import json
 

@@ -188,8 +188,9 @@ def test_cross_play_tables_give_each_figure_apart():
 
     text = cross_play_tables(_cells(), "title")
     assert text.count("| team \\ opponents | x") == 3  # SR, catch rate, time to capture
-    # 5 of 6 prey caught over 3 episodes: the mean of 100, 100 and 50; 54 steps over 5 captures.
-    assert "83.3 ±" in text and "| 10.8" in text
+    # 5 of 6 prey caught over 3 episodes: the mean of 100, 100 and 50 (a resample of three 50s has odds 1 in 27, above
+    # the 2.5 % tail, so the bootstrap interval reaches down to 50); 54 steps over 5 captures.
+    assert "83.3 [50.0, 100.0]" in text and "| 10.8" in text
 
 
 @pytest.mark.slow
