@@ -19,6 +19,7 @@ one catch with a Wilson interval, and the training's wall and CPU time (``--eval
     python examples/simple_tag_adapter.py --no-landmarks
     python examples/simple_tag_adapter.py --method transfer --seed 1
     python examples/simple_tag_adapter.py --env-steps 90000 --eval-every 10000   # with a learning curve
+    python examples/simple_tag_adapter.py --num-adversaries 8 --num-good 3 --distance-prior 2   # nearest-first start
 
 ``studies/simple_tag_study.py`` runs every method on 3 seeds and writes the table of
 docs/decisions/0030-simple-tag-landmarks-and-critic.md.
@@ -69,6 +70,9 @@ class Args:
     """obstacles: the landmarks of the entity layout (static entities, one row each)"""
     landmarks: bool = True
     """observe the obstacles as the landmark table (--no-landmarks drops them: the run without landmarks)"""
+    distance_prior: float = 0.0
+    """CPF-RGR / TRANSFER: the agent graph's attention starts weighted towards the nearest good agents by a learned
+    -kappa * distance score term starting at this kappa (0: none, the recipe's; RGRPolicy's distance_prior)"""
     max_cycles: int = 25
     """episode length (mpe2's default)"""
     prey: str = "flee"
@@ -112,6 +116,16 @@ def row_name(method: str, landmarks: bool) -> str:
     return METHOD_NAMES[method] + ("" if landmarks else ", no landmarks")
 
 
+def policy_kwargs(args: Args, settings: recipes.Settings) -> dict[str, Any]:
+    """The recipe's policy kwargs for this team, with ``--distance-prior`` for the graph methods."""
+    kwargs = recipes.policy_kwargs(args.method, args.num_adversaries, args.num_good, settings)
+    if args.distance_prior:
+        if args.method == "mlp":
+            raise ValueError("--distance-prior is an argument of the graph methods (cpf-rgr, transfer), not of mlp")
+        kwargs["distance_prior"] = args.distance_prior
+    return kwargs
+
+
 def build_model(args: Args, env) -> RGRPPO:
     """RGRPPO with the library's tuned settings (:data:`sb3_rgr.recipes.TUNED`), its slots sized for this team.
 
@@ -125,7 +139,7 @@ def build_model(args: Args, env) -> RGRPPO:
                                 lead=settings.n_envs * settings.n_steps / args.env_steps)
     return RGRPPO(
         recipes.POLICIES[args.method], env, learning_rate=lr, **recipes.ppo_kwargs(settings, args.num_adversaries),
-        policy_kwargs=recipes.policy_kwargs(args.method, args.num_adversaries, args.num_good, settings),
+        policy_kwargs=policy_kwargs(args, settings),
         seed=args.seed, device="cpu", verbose=0,
     )
 

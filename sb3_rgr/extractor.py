@@ -107,6 +107,9 @@ class RGRExtractor(BaseFeaturesExtractor):
         columns after it (velocity, and the wall distances of an env with ``wall_view``), so that nothing the
         policy reads depends on where the arena's origin is or how big it is (the position still places the
         agents for ``comm_range``)
+    :param distance_prior: the agent graph's attention over the opponents starts weighted towards the nearest ones,
+        by a learned ``- kappa * dist`` term in its scores with ``kappa`` starting here
+        (:class:`~sb3_rgr.modules.AgentGraphReasoning`; ``0``: no term, the paper's form)
     """
 
     def __init__(
@@ -125,6 +128,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         landmarks: bool | None = None,
         nearest_landmarks: int | None = None,
         self_position: bool = True,
+        distance_prior: float = 0.0,
     ):
         layout.check_space(observation_space)
         if nearest_allies is not None and nearest_allies < 0:
@@ -151,7 +155,9 @@ class RGRExtractor(BaseFeaturesExtractor):
         self.self_position = self_position
         if not self_position and self_dim <= 2:
             raise ValueError(f"self_position=False leaves nothing of a self row of {self_dim} columns to read")
-        self.agent_graph = AgentGraphReasoning(self_dim if self_position else self_dim - 2, entity_dim, hidden_dim)
+        self.agent_graph = AgentGraphReasoning(
+            self_dim if self_position else self_dim - 2, entity_dim, hidden_dim, distance_prior=distance_prior
+        )
         if opponent_graph:
             self.relation_graph = OpponentGraphReasoning(entity_dim, hidden_dim, residual=relation_residual)
             self.predictor = StatePredictor(hidden_dim)
@@ -166,12 +172,16 @@ class RGRExtractor(BaseFeaturesExtractor):
         self.communication = TeamCommunication(hidden_dim, n_heads=n_heads, n_hops=n_hops)
 
     def reset_parameters(self) -> None:
-        """The extractor's own initialisation: PyTorch's defaults for every layer and a zero output
-        layer for the state predictor. :class:`~sb3_rgr.policies.RGRPolicy` calls it after SB3's
-        orthogonal initialisation, which would otherwise overwrite every Linear here."""
+        """The extractor's own initialisation: PyTorch's defaults for every layer, a zero output
+        layer for the state predictor and the agent graph's distance weight at ``distance_prior``.
+        :class:`~sb3_rgr.policies.RGRPolicy` calls it after SB3's orthogonal initialisation, which would
+        otherwise overwrite every Linear here."""
         for module in self.modules():
             if isinstance(module, (nn.Linear, nn.LSTM)):
                 module.reset_parameters()
+        if self.agent_graph.distance_weight is not None:
+            with th.no_grad():
+                self.agent_graph.distance_weight.fill_(self.agent_graph.distance_prior)
         if self.opponent_graph:
             self.predictor.reset_parameters()
         if self.landmarks:

@@ -14,7 +14,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_rgr import kernels
+from sb3_rgr import kernels, layout
 
 
 def tracing() -> bool:
@@ -104,16 +104,27 @@ class AgentGraphReasoning(nn.Module):
     of ``e_ij`` over the alive opponents, ``h^o_i = sum_j a_ij h_opp,j`` (zero when none is alive) and
     the agent-level representation ``h^a_i = [h^o_i, h_i]``.
 
+    With ``distance_prior=k > 0`` the scores get a learned distance term, ``e_ij - kappa * dist_ij`` with ``kappa``
+    starting at ``k``: a new model's encodings are small, so its scores start near zero and the softmax near uniform,
+    and ``h^o_i`` begins as the mean over the opponents; with the term it begins weighted towards the nearest ones
+    (``exp(-k * dist)``), the view the MLP baseline gets from its nearest-first slots, and the model learns how much
+    of that to keep.
+
     :param self_dim: ``F_s``
     :param entity_dim: ``F_e``
     :param hidden_dim: ``d``
+    :param distance_prior: starting ``kappa`` of the learned distance term (``0``: no term and no parameter)
     """
 
-    def __init__(self, self_dim: int, entity_dim: int, hidden_dim: int):
+    def __init__(self, self_dim: int, entity_dim: int, hidden_dim: int, distance_prior: float = 0.0):
         super().__init__()
+        if distance_prior < 0:
+            raise ValueError(f"distance_prior must be >= 0, got {distance_prior}")
         self.agent_encoder = mlp(self_dim, hidden_dim)
         self.opponent_encoder = mlp(entity_dim, hidden_dim)
         self.scale = 1.0 / math.sqrt(hidden_dim)
+        self.distance_prior = distance_prior
+        self.distance_weight = nn.Parameter(th.tensor(float(distance_prior))) if distance_prior else None
 
     @property
     def output_dim(self) -> int:
@@ -130,6 +141,8 @@ class AgentGraphReasoning(nn.Module):
         h_opp = self.opponent_encoder(opponents)
         # Broadcast products beat batched matmuls of (1 x d) matrices on CPU.
         scores = (h_self[:, None, :] * h_opp).sum(dim=-1) * self.scale
+        if self.distance_weight is not None:
+            scores = scores - self.distance_weight * opponents[..., layout.DIST]
         weights = masked_softmax(scores, opponents_mask)
         h_o = (weights[..., None] * h_opp).sum(dim=1)
         return th.cat([h_o, h_self], dim=-1)

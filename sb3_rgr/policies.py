@@ -22,7 +22,7 @@ from sb3_rgr.flat import EntityMLPCriticExtractor, EntityMLPExtractor
 CRITIC_FEATURES = ("graph", "mlp")
 EXTRACTOR_KEYS = ("hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "opponent_graph", "opponent_summary",
                   "relation_residual", "nearest_allies", "nearest_opponents", "landmarks", "nearest_landmarks",
-                  "self_position")
+                  "self_position", "distance_prior")
 
 
 def _adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict | None:
@@ -197,6 +197,8 @@ class RGRPolicy(TeamPolicy):
     :param nearest_landmarks: locality: the landmarks each agent attends to, nearest first (``None``: all)
     :param self_position: the extractors read the self row's world position (``False``: only the columns after
         it; :class:`~sb3_rgr.extractor.RGRExtractor`)
+    :param distance_prior: the agent graph's attention starts weighted towards the nearest opponents by a learned
+        ``- kappa * dist`` score term starting at this ``kappa`` (``0``: none; :class:`~sb3_rgr.extractor.RGRExtractor`)
     :param critic_opponent_graph: with ``share_features_extractor=False``, whether the value function's own
         extractor has the opponent graph (``None``: as the policy's); ``False`` gives CPF-RGR a TRANSFER-sized
         critic, a fraction of the cost, since only the policy needs the predictions
@@ -236,6 +238,7 @@ class RGRPolicy(TeamPolicy):
         landmarks: bool | None = None,
         nearest_landmarks: int | None = None,
         self_position: bool = True,
+        distance_prior: float = 0.0,
         critic_opponent_graph: bool | None = None,
         critic_features: str = "graph",
         critic_ally_slots: int | None = None,
@@ -266,6 +269,7 @@ class RGRPolicy(TeamPolicy):
             landmarks=layout.landmark_count(observation_space) > 0 if landmarks is None else landmarks,
             nearest_landmarks=nearest_landmarks,
             self_position=self_position,
+            distance_prior=distance_prior,
         )
         self.critic_opponent_graph = opponent_graph if critic_opponent_graph is None else critic_opponent_graph
         if self.critic_opponent_graph != opponent_graph and share_features_extractor:

@@ -252,6 +252,18 @@ def test_sizes_are_policy_kwargs_and_recorded():
         make_policy(3, 2, features_extractor_kwargs=dict(hidden_dim=4))
 
 
+def test_distance_prior_is_a_recorded_policy_kwarg_that_survives_sb3_init():
+    policy = make_policy(3, 2, hidden_dim=16, distance_prior=2.0)
+    weight = policy.features_extractor.agent_graph.distance_weight
+    assert weight.item() == 2.0  # SB3's orthogonal init and the extractor's reset leave kappa where it starts
+    assert any(p is weight for group in policy.optimizer.param_groups for p in group["params"])
+    params = policy._get_constructor_parameters()
+    assert params["distance_prior"] == 2.0
+    rebuilt = RGRPolicy(**params)
+    rebuilt.load_state_dict(policy.state_dict())
+    assert "features_extractor.agent_graph.distance_weight" not in make_policy(3, 2, hidden_dim=16).state_dict()
+
+
 def test_policy_rejects_spaces_outside_the_layout():
     with pytest.raises(ValueError, match="Dict observation space"):
         RGRPolicy(spaces.Box(-1, 1, (4,)), spaces.Discrete(5), lambda _: 1e-3)

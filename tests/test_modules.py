@@ -78,6 +78,30 @@ def test_agent_graph_attention_follows_eq_3_to_5():
     assert th.allclose(module(s, opponents, mask)[0], expected, atol=1e-6)
 
 
+def test_agent_graph_distance_prior_starts_at_the_nearest_opponent_and_is_learned():
+    s = th.randn(5, 7)
+    opponents = th.randn(5, 3, 7)
+    opponents[..., 4] = th.tensor([2.0, 0.5, 1.0])  # the distance column: opponent 1 is the nearest
+    mask = th.ones(5, 3)
+    plain = AgentGraphReasoning(7, 7, D)
+    assert plain.distance_weight is None and "distance_weight" not in plain.state_dict()  # saved models unchanged
+    module = AgentGraphReasoning(7, 7, D, distance_prior=50.0)
+    module.load_state_dict({**plain.state_dict(), "distance_weight": th.tensor(50.0)})
+    h_nearest = module.opponent_encoder(opponents[:, 1])
+    assert th.allclose(module(s, opponents, mask)[:, :D], h_nearest, atol=1e-5)
+    # The scores are the plain module's minus kappa * dist: with kappa = 1 the weights are the plain ones times
+    # exp(-dist), renormalised.
+    module.distance_weight.data.fill_(1.0)
+    h = plain.agent_encoder(s)
+    h_opp = plain.opponent_encoder(opponents)
+    a = th.softmax((h_opp @ h[..., None])[..., 0] / D**0.5 - opponents[..., 4], dim=1)
+    assert th.allclose(module(s, opponents, mask)[:, :D], (a[..., None] * h_opp).sum(1), atol=1e-6)
+    module(s, opponents, mask).sum().backward()
+    assert module.distance_weight.grad is not None and module.distance_weight.grad != 0
+    with pytest.raises(ValueError, match="distance_prior"):
+        AgentGraphReasoning(7, 7, D, distance_prior=-1.0)
+
+
 def test_opponent_graph_equivariant_and_masked():
     module = OpponentGraphReasoning(4, D)
     agents, agents_mask = th.randn(6, 3, 4), th.ones(6, 3)

@@ -54,6 +54,20 @@ def test_the_graph_acts_as_predict_at_every_size(tmp_path, method, frame):
     _predict_and_onnx_agree(model, path, "predator-prey", SIZES, frame=recipes.env_options(settings))
 
 
+def test_the_distance_prior_exports_exactly(tmp_path):
+    th.manual_seed(0)
+    settings = dataclasses.replace(recipes.tuned("predator-prey"), hidden_dim=16, n_envs=4)
+    recipe = recipes.get("predator-prey", "cpf-rgr", 5, 2, **{f.name: getattr(settings, f.name)
+                                                              for f in dataclasses.fields(settings)})
+    venv = envs.make_vec_env("predator-prey", **recipe.env_kwargs, seed=0)
+    kwargs = recipe.model_kwargs
+    kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], "distance_prior": 2.0}
+    model = RGRPPO(recipe.policy, venv, **kwargs, seed=0, device="cpu")
+    assert model.policy.pi_features_extractor.agent_graph.distance_weight is not None
+    path = export_onnx(model, tmp_path / "policy.onnx")
+    _predict_and_onnx_agree(model, path, "predator-prey", SIZES[:3])
+
+
 def test_a_shipped_lstm_policy_exports_exactly(tmp_path):
     source = ROOT / "models" / "defender-attacker_cpf-rgr_3v5.zip"
     model = RGRPPO.load(source, device="cpu")
