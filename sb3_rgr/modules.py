@@ -124,7 +124,8 @@ class AgentGraphReasoning(nn.Module):
         self.opponent_encoder = mlp(entity_dim, hidden_dim)
         self.scale = 1.0 / math.sqrt(hidden_dim)
         self.distance_prior = distance_prior
-        self.distance_weight = nn.Parameter(th.tensor(float(distance_prior))) if distance_prior else None
+        # A parameter, built on the CPU as every nn.Linear's weights are and moved with the module.
+        self.distance_weight = nn.Parameter(th.tensor(float(distance_prior), device="cpu")) if distance_prior else None
 
     @property
     def output_dim(self) -> int:
