@@ -66,9 +66,7 @@ def bootstrap_ci(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTS
     if x.size < 2:
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
-    # Counts per value instead of index arrays: (resamples, n) small integers, the same law as resampled indices.
-    counts = rng.multinomial(x.size, np.full(x.size, 1.0 / x.size), size=resamples)
-    means = counts @ x / x.size
+    means = x[rng.integers(0, x.size, size=(resamples, x.size), dtype=np.int32)].mean(axis=1)
     tail = 100 * (1 - CONFIDENCE) / 2
     low, high = np.percentile(means, [tail, 100 - tail])
     return float(low), float(high)

@@ -124,8 +124,8 @@ def main() -> int:
         wall = wall_seconds(run_dir(root, args.task, method, seed))
         ok = "yes" if row["sr"] >= args.target_sr else "no"
         reached = steps_to(run_dir(root, args.task, method, seed), args.threshold)
-        mlp = steps_to(run_dir(root, args.task, "mlp", seed), args.threshold)
-        ratio = f"{reached / mlp:.2f}x" if reached and mlp and method != "mlp" else ""
+        mlp = None if method == "mlp" else steps_to(run_dir(root, args.task, "mlp", seed), args.threshold)
+        ratio = f"{reached / mlp:.2f}x" if reached and mlp else ""
         lines.append(f"| {method} | {seed} | {row['sr']:.1f} [{row['sr_low']:.1f}, {row['sr_high']:.1f}] | "
                      f"{row['el']:.1f} | {row['mr']:.2f} | {'' if wall is None else f'{wall / 60:.1f}'} | {ok} | "
                      f"{'never' if reached is None else f'{reached:,}'} | {ratio} |")
