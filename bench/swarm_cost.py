@@ -6,7 +6,13 @@ alternating window by window so that load from other processes falls on all of t
 with random moves (predator-prey, ``density=1``: the arena grows with the teams); the policy acts on the same
 observations (deterministic ``predict``, and the ONNX graph of the same weights).
 
+With ``--observe nearest`` the env sends each agent only the teammates and opponents the policy's locality keeps
+(``observed_allies`` / ``observed_opponents`` of the model's ``nearest_allies`` / ``nearest_opponents``), with their
+identities; the ONNX graph, which takes every entity's row, is left out. The last column gives the observation's
+size: floats per agent row and the observations of a 64-game, 64-step rollout.
+
     python bench/swarm_cost.py                  # the shipped 5v2 CPF-RGR policy, 5v2 / 20v8 / 50v20 / 100v40
+    python bench/swarm_cost.py --observe nearest
     python bench/swarm_cost.py --quick
 """
 
@@ -50,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--windows", type=int, default=5, help="timing windows per size and part")
     parser.add_argument("--seconds", type=float, default=0.5, help="length of a window")
     parser.add_argument("--quick", action="store_true", help="two short windows")
+    parser.add_argument("--observe", choices=("all", "nearest"), default="all",
+                        help="nearest: the env sends only the entities the model's locality keeps")
     add_markdown_option(parser)
     args = parser.parse_args(argv)
     if args.quick:
@@ -62,13 +70,20 @@ def main(argv: list[str] | None = None) -> int:
     from sb3_rgr.export import export_onnx
     from sb3_rgr.onnx_player import OnnxPolicy
 
-    graph = export_onnx(RGRPPO.load(args.model, device="cpu"), Path(tempfile.mkdtemp()) / "policy.onnx")
-    onnx_policy = OnnxPolicy(graph)
+    options = {}
+    if args.observe == "nearest":
+        from sb3_rgr.transfer import saved_policy_kwargs
+
+        kwargs = saved_policy_kwargs(args.model)
+        options = dict(observed_allies=kwargs.get("nearest_allies"), observed_opponents=kwargs.get("nearest_opponents"))
+    else:
+        graph = export_onnx(RGRPPO.load(args.model, device="cpu"), Path(tempfile.mkdtemp()) / "policy.onnx")
+        onnx_policy = OnnxPolicy(graph)
     rng = np.random.default_rng(0)
     parts: dict[tuple[int, int], dict[str, object]] = {}
     for n, m in SIZES:
         venv = envs.make_vec_env("predator-prey", args.n_envs, n_agents=n, n_opponents=m, seed=0, density=1.0,
-                                 monitor=False)
+                                 monitor=False, **options)
         model = RGRPPO.load_for_env(args.model, venv, n_steps=1, batch_size=venv.num_envs, device="cpu")
         obs = venv.reset()
         moves = rng.integers(5, size=(8, venv.num_envs))
@@ -81,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     timers = {
         "env step": env_step,
         "policy forward (torch)": lambda p: p["model"].predict(p["obs"], deterministic=True),
-        "ONNX graph (onnxruntime)": lambda p: onnx_policy(p["obs"]),
     }
+    if args.observe == "all":
+        timers["ONNX graph (onnxruntime)"] = lambda p: onnx_policy(p["obs"])
     seconds: dict[tuple[str, tuple[int, int]], list[float]] = {}
     for _ in range(args.windows):
         for name, fn in timers.items():
@@ -93,16 +109,24 @@ def main(argv: list[str] | None = None) -> int:
         base = statistics.median(seconds[(name, SIZES[0])]) / (args.n_envs * SIZES[0][0])
         for n, m in SIZES:
             per_agent = statistics.median(seconds[(name, (n, m))]) / (args.n_envs * n)
-            rows.append(f"| {name} | {n}v{m} | {1e6 * per_agent:.2f} | {per_agent / base:.2f} |")
-    table = "\n".join(["| part | size | us per agent-step | x 5v2 |", "|---|---|---|---|", *rows])
-    print(f"machine: {describe()}\n{args.n_envs} games, predator-prey at density 1\n\n{table}")
+            rows.append(f"| {name} | {n}v{m} | {1e6 * per_agent:.2f} | {per_agent / base:.2f} | |")
+    for n, m in SIZES:
+        floats = sum(v[0].size for v in parts[(n, m)]["obs"].values())
+        rows.append(f"| observation | {n}v{m} | | | {floats} floats per agent row; "
+                    f"{4 * floats * 64 * 64 * n / 2**30:.3f} GiB per 64 x 64 rollout |")
+    table = "\n".join(["| part | size | us per agent-step | x 5v2 | size |", "|---|---|---|---|---|", *rows])
+    view = "every entity" if args.observe == "all" else f"the nearest ({options['observed_allies']} teammates, " \
+        f"{options['observed_opponents']} opponents)"
+    print(f"machine: {describe()}\n{args.n_envs} games, predator-prey at density 1, observing {view}\n\n{table}")
     write_section(args.markdown, section(
         "Cost per agent-step as the teams grow", __file__, argv if argv is not None else sys.argv[1:],
         f"Microseconds per agent-step of the env step (random moves), the policy's forward (deterministic predict, "
         f"`{Path(args.model).name}`) and its ONNX graph, {args.n_envs} games of predator-prey at 5v2's density "
         "(`density=1`), one thread, each beside 5v2 measured in the same run (median of "
-        f"{args.windows} alternating windows). Every agent observes every teammate and opponent, so the cost per "
-        "agent grows with the team.", table))
+        f"{args.windows} alternating windows). "
+        + ("Every agent observes every teammate and opponent, so the cost per agent grows with the team."
+           if args.observe == "all" else f"Every agent observes {view} with their identities "
+           "(`--observe nearest`)."), table))
     return 0
 
 

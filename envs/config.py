@@ -80,6 +80,14 @@ class TaskConfig:
     """The self row gains four columns: the distances to the west, east, south and north walls, each clipped at
     this, so that a policy can know where the walls are without reading its position in the world (``None``: the
     self row is position and velocity)."""
+    observed_allies: int | None = None
+    """The teammates table holds only each agent's nearest this many teammates (within the sensing range), nearest
+    first, and the observation gains the identity keys of :mod:`sb3_rgr.layout` (``None``: every teammate, in
+    index order; with ``observed_opponents`` set, every teammate nearest first with identities)."""
+    observed_opponents: int | None = None
+    """The opponents table holds only each agent's nearest this many alive opponents (within the sensing range),
+    nearest first, with their identities (``None``: every opponent in its fixed row; with ``observed_allies`` set,
+    every opponent nearest first with identities)."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARD_MODES:
@@ -114,11 +122,28 @@ class TaskConfig:
             raise ValueError(f"shaping_gamma must be in [0, 1], got {self.shaping_gamma!r}")
         if not 0 <= self.damping < 1:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
-        for name in ("sensing_range", "wall_view"):
+        for name in ("sensing_range", "wall_view", "observed_allies", "observed_opponents"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0 or None, got {getattr(self, name)!r}")
         if max(self.agent_size, self.opponent_size) >= self.arena_half_size:
             raise ValueError("entity sizes must be smaller than arena_half_size")
+
+    @property
+    def identities(self) -> bool:
+        """Whether the observation holds the nearest entities with their identities (``observed_*`` set)."""
+        return self.observed_allies is not None or self.observed_opponents is not None
+
+    def observed_rows(self) -> tuple[int, int]:
+        """Rows of the teammates and opponents tables: ``(N - 1, M)`` capped at ``observed_allies`` and
+        ``observed_opponents``."""
+        allies, opponents = self.n_agents - 1, self.n_opponents
+        return (allies if self.observed_allies is None else min(allies, self.observed_allies),
+                opponents if self.observed_opponents is None else min(opponents, self.observed_opponents))
+
+    def table_rows(self) -> dict[str, int]:
+        """``sb3_rgr.layout.make_space``'s ``ally_rows`` and ``opponent_rows`` of the team's observation, empty without
+        identities."""
+        return dict(zip(("ally_rows", "opponent_rows"), self.observed_rows())) if self.identities else {}
 
     def _positive(self) -> tuple[str, ...]:
         return (

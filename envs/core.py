@@ -26,6 +26,30 @@ def _states(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
     return out
 
 
+def _team_distances(pos: np.ndarray) -> np.ndarray:
+    """Squared distances ``(E, N, N)`` between the members of each team ``(E, N, 2)``, ``inf`` from a member to
+    itself: they order the teammates as the distances do."""
+    # Coordinate by coordinate (numpy's arithmetic over a trailing axis of 2 is several times slower), in float32: the
+    # differences are then those of the observation's rows, which the policies' own nearest-first selection reads.
+    x, y = pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32)
+    dx = x[:, :, None] - x[:, None, :]
+    dist = dx * dx
+    dx = np.subtract(y[:, :, None], y[:, None, :], out=dx)
+    dist += dx * dx
+    dist[:, np.arange(pos.shape[1]), np.arange(pos.shape[1])] = np.inf
+    return dist
+
+
+def _nearest(dist: np.ndarray, k: int) -> np.ndarray:
+    """Indices ``(..., k)`` of the ``k`` smallest entries of ``dist`` ``(..., K)`` along the last axis, smallest first
+    (``inf`` entries last: absent entities)."""
+    if k < dist.shape[-1]:
+        picked = np.argpartition(dist, k - 1, axis=-1)[..., :k]
+        order = np.argsort(np.take_along_axis(dist, picked, axis=-1), axis=-1, kind="stable")
+        return np.take_along_axis(picked, order, axis=-1)
+    return np.argsort(dist, axis=-1, kind="stable")
+
+
 class BatchedTask:
     """Base class of a batched adversarial particle task.
 
@@ -238,6 +262,8 @@ class BatchedTask:
             :mod:`sb3_rgr.layout` (``entity_dim`` of them); with a sensing range, the teammates and opponents beyond
             it are masked out (rows zero). Every array is new: callers may keep them.
         """
+        if self.config.identities:
+            return self._observe_nearest(envs)
         f32 = np.float32
         E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
         own = np.empty((E * N, self.self_dim), f32)
@@ -269,6 +295,51 @@ class BatchedTask:
             layout.ALLIES_MASK: allies_mask,
             layout.OPPONENTS: opponents.reshape(E * N, M, self.entity_dim),
             layout.OPPONENTS_MASK: mask,
+            layout.TEAM: np.repeat(team, N, axis=0),
+        }
+
+    def _observe_nearest(self, envs: np.ndarray | slice) -> dict[str, np.ndarray]:
+        """:meth:`observe` with each agent's nearest teammates and alive opponents only (``config.observed_rows()``
+        of each, nearest first) and the identity keys; entities beyond the sensing range are masked as there.
+
+        The selection works on the world distances of every pair, ``O(N (N + M))`` numbers per game (the opponents'
+        are the step's pair table), but only the selected rows are built, so the tables cost ``O(N (K_a + K_o))``."""
+        f32 = np.float32
+        E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
+        k_a, k_o = self.config.observed_rows()
+        agent_pos = self.agent_pos[envs]
+        own = np.empty((E * N, self.self_dim), f32)
+        agents = _states(agent_pos, self.agent_vel[envs])  # (E * N, 4)
+        own[:, :4] = agents
+        game = np.arange(E)[:, None, None]
+        tables, masks, ids = [], [], []
+        for k, dist, count, states, world in (
+            (k_a, _team_distances(agent_pos), N, agents, agent_pos),
+            (k_o, np.where(self.alive[envs][:, None, :], self._pairs()[2][..., envs].transpose(2, 0, 1), np.inf), M,
+             _states(self.opp_pos[envs], self.opp_vel[envs]), self.opp_pos[envs]),
+        ):
+            picked = _nearest(dist, k)  # (E, N, k) entity indices, nearest first
+            rows = (game * count + picked).reshape(-1)
+            table = self._entity_table(states, rows, agents, k)
+            if self.entity_extras:
+                table[:, layout.ENTITY_DIM:] = self._entity_extras(world).reshape(E * count, -1).take(rows, axis=0)
+            mask = np.isfinite(np.take_along_axis(dist, picked, axis=-1)).astype(f32).reshape(E * N, k)
+            if self.config.sensing_range is not None:
+                mask = self._in_range(table, mask)
+            table[mask.reshape(-1) == 0] = 0.0
+            tables.append(table.reshape(E * N, k, self.entity_dim))
+            masks.append(mask)
+            ids.append(np.where(mask > 0, picked.reshape(E * N, k), -1).astype(f32))
+        self._wall_columns(own, agent_pos)
+        team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
+        return {
+            layout.SELF: own,
+            layout.ALLIES: tables[0],
+            layout.ALLIES_MASK: masks[0],
+            layout.ALLIES_ID: ids[0],
+            layout.OPPONENTS: tables[1],
+            layout.OPPONENTS_MASK: masks[1],
+            layout.OPPONENTS_ID: ids[1],
             layout.TEAM: np.repeat(team, N, axis=0),
         }
 

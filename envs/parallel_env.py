@@ -37,7 +37,8 @@ class AdversarialParallelEnv(ParallelEnv):
         self.possible_agents = [f"{spec.agent_prefix}_{i}" for i in range(n)]
         self.agents: list[str] = []
         self._observation_space = layout.make_space(
-            n, self.config.n_opponents, self_dim=self._task.self_dim, entity_dim=self._task.entity_dim
+            n, self.config.n_opponents, self_dim=self._task.self_dim, entity_dim=self._task.entity_dim,
+            **self.config.table_rows(),
         )
         self._action_space = spaces.Discrete(N_ACTIONS)
 

@@ -57,6 +57,9 @@ class TwoTeamsParallelEnv(ParallelEnv):
         self.opponent_agents = [f"{spec.opponent_prefix}_{j}" for j in range(M)]
         self.possible_agents = self.team_agents + self.opponent_agents
         self.agents: list[str] = []
+        if self.config.identities:
+            raise ValueError("observed_allies / observed_opponents shape the team's observation only; in a game of "
+                             "two learning teams every agent observes every entity")
         dims = {"self_dim": self._task.self_dim, "entity_dim": self._task.entity_dim}
         team_space, opponent_space = layout.make_space(N, M, **dims), layout.make_space(M, N, **dims)
         self._observation_spaces = {a: team_space for a in self.team_agents}

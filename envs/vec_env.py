@@ -66,8 +66,12 @@ class NativeVecEnv(VecEnv):
         self.opponent_policy = opponent_policy
         n, m = self.config.n_agents, self.config.n_opponents
         self.n_envs, self.n_agents = self.task.n_envs, (n if self.team_learns else m)
+        if self.config.identities and not self.team_learns:
+            raise ValueError("observed_allies / observed_opponents shape the team's observation; the "
+                             f"{self.learner} observe every entity")
         obs_space = layout.make_space(
-            self.n_agents, m if self.team_learns else n, self_dim=self.task.self_dim, entity_dim=self.task.entity_dim
+            self.n_agents, m if self.team_learns else n, self_dim=self.task.self_dim, entity_dim=self.task.entity_dim,
+            **self.config.table_rows(),
         )
         self.render_mode = render_mode
         super().__init__(self.n_envs * self.n_agents, obs_space, spaces.Discrete(N_ACTIONS))

@@ -153,6 +153,8 @@ class TaskOptions:
     """world: reads its position; local: wall distances."""
     sensing_range: float | None = _TUNED.sensing_range
     """Farther entities are out of view and communication."""
+    observe: Annotated[Literal["all", "nearest"], tyro.conf.arg(metavar="all|nearest")] = _TUNED.observe
+    """nearest: the env sends only the --nearest-* entities."""
 
 
 @dataclass
@@ -202,7 +204,7 @@ class ModelOptions:
     hidden_dim: int = _TUNED.hidden_dim
     """Width of the encoders, attention and heads (mlp: of its two hidden layers)."""
     lstm_dim: int | None = _TUNED.lstm_dim
-    """State size of the opponent LSTM (None: hidden-dim // 2; cpf-rgr)."""
+    """LSTM state size (None: hidden-dim // 2; cpf-rgr)."""
     n_heads: int = _TUNED.n_heads
     """Attention heads of the communication transformer."""
     n_hops: int = _TUNED.n_hops
@@ -338,7 +340,7 @@ STRUCTURAL_FIELDS = (
     "hidden_dim", "lstm_dim", "n_heads", "n_hops", "comm_range", "max_cycles", "total_timesteps", "updates_per_stage",
     "reward", "critic", "opponent_summary", "relation_residual", "nearest_allies", "nearest_opponents", "stage_steps",
     "init_from", "start_stage", "workers", "rank_scenarios", "stage_learning_rates", "learn", "opponent_policy",
-    "self_play", "density", "frame", "sensing_range", "stage_sensing_ranges",
+    "self_play", "density", "frame", "sensing_range", "stage_sensing_ranges", "observe",
 )
 
 REMOVED_OPTIONS: dict[str, object] = {"clock": False, "shaping_gamma": None, "critic_view": "policy"}

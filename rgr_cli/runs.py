@@ -289,6 +289,8 @@ def resolve_policy(target: str, method: str = "auto", task: str = "auto") -> Pol
         trained_on = Scenario(*layout.check_space(space))
         if space[layout.SELF].shape[0] == 8:  # the wall distances of the local frame follow the position and velocity
             options = {"wall_view": recipes.WALL_VIEW}
+        if layout.has_identities(space):  # the file's tables hold the nearest entities: play it with as many
+            options["observed_allies"], options["observed_opponents"] = layout.table_rows(space)
         if side not in (None, recipes.SIDES[run_task][0]):  # the space is the opponents' own: M agents, N opponents
             trained_on = Scenario(trained_on.n_opponents, trained_on.n_agents)
     return PolicyRef(METHOD_LABELS[found], found, path, run_task, trained_on, max_cycles, None, side, options)

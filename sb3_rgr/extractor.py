@@ -51,6 +51,25 @@ def check_team_rows(team: th.Tensor, n_agents: int) -> None:
         )
 
 
+def heard_from_identities(ally_ids: th.Tensor, allies_mask: th.Tensor, n_agents: int) -> th.Tensor:
+    """The teammates each agent hears, in the layout's ally-column order (column ``c`` of agent ``i`` is agent
+    ``c + (c >= i)``), from the identities of the rows it sees.
+
+    :param ally_ids: ``(R, K)`` the teammate index of each row (-1 absent), ``R = B * N`` rows, teams contiguous
+    :param allies_mask: ``(R, K)``
+    :param n_agents: ``N``
+    :return: ``(R, N - 1)``, the mask of each seen teammate in its column
+    """
+    rows = ally_ids.shape[0]
+    ids = ally_ids.long()
+    own = (th.arange(rows, device=ids.device) % n_agents)[:, None]
+    present = (allies_mask > 0) & (ids >= 0)
+    # Absent rows go to a padding column N - 1, cut off below.
+    column = th.where(present, ids - (ids > own).long(), n_agents - 1)
+    heard = allies_mask.new_zeros(rows, n_agents).scatter(1, column, allies_mask * present)
+    return heard[:, : n_agents - 1]
+
+
 def _zero_absent(rows: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """Rows ``(R, K, F)`` with those of absent entities (``mask`` ``(R, K)`` zero) set to zero."""
     if not tracing() and bool((mask > 0).all()):
@@ -130,7 +149,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         self_position: bool = True,
         distance_prior: float = 0.0,
     ):
-        layout.check_space(observation_space)
+        n_agents, _ = layout.check_space(observation_space)
         if nearest_allies is not None and nearest_allies < 0:
             raise ValueError(f"nearest_allies must be >= 0 or None, got {nearest_allies}")
         if nearest_opponents is not None and nearest_opponents < 1:
@@ -139,6 +158,8 @@ class RGRExtractor(BaseFeaturesExtractor):
             raise ValueError(f"nearest_landmarks must be >= 1 or None, got {nearest_landmarks}")
         self.nearest_allies = nearest_allies
         self.nearest_opponents = nearest_opponents
+        # With identity keys the tables are shorter than the team, whose size only the space declares.
+        self.team_size = n_agents if layout.has_identities(observation_space) else None
         self.nearest_landmarks = nearest_landmarks
         if opponent_summary not in OPPONENT_SUMMARIES:
             raise ValueError(f"unknown opponent_summary {opponent_summary!r}; choose one of {OPPONENT_SUMMARIES}")
@@ -225,7 +246,12 @@ class RGRExtractor(BaseFeaturesExtractor):
         allies_mask = observations[layout.ALLIES_MASK]
         opponents_mask = observations[layout.OPPONENTS_MASK]
         rows, n_allies = allies.shape[:2]
-        n_agents = n_allies + 1
+        ally_ids = observations.get(layout.ALLIES_ID)
+        if ally_ids is not None and self.team_size is None:
+            raise ValueError(f"the observation has the identity keys {layout.ID_KEYS} but the extractor was built on "
+                             "a space without them, which does not declare the team size")
+        # Tables of every teammate (no identities) show the team size, whichever space the extractor was built on.
+        n_agents = n_allies + 1 if ally_ids is None else self.team_size
         n_slots = opponents_mask.shape[1]
         if not tracing():  # a traced graph has no team key: its caller passes whole teams
             check_team_rows(observations[layout.TEAM], n_agents)
@@ -244,12 +270,17 @@ class RGRExtractor(BaseFeaturesExtractor):
         heard_mask = allies_mask
         if self.nearest_allies is not None and (n_allies > self.nearest_allies or tracing()):
             allies, allies_mask, ally_slots = nearest_entities(allies, allies_mask, self.nearest_allies)
-            # The communication graph: each agent hears its nearest present teammates (ally-table columns; traced,
-            # the selection's padding columns come after them and are cut off).
-            heard = th.zeros_like(heard_mask)
-            if tracing():
-                heard = F.pad(heard, (0, self.nearest_allies))
-            heard_mask = heard.scatter(1, ally_slots, allies_mask)[:, :n_allies]
+            if ally_ids is None:
+                # The communication graph: each agent hears its nearest present teammates (ally-table columns;
+                # traced, the selection's padding columns come after them and are cut off).
+                heard = th.zeros_like(heard_mask)
+                if tracing():
+                    heard = F.pad(heard, (0, self.nearest_allies))
+                heard_mask = heard.scatter(1, ally_slots, allies_mask)[:, :n_allies]
+            else:
+                ally_ids = th.gather(ally_ids, 1, ally_slots)
+        if ally_ids is not None:
+            heard_mask = heard_from_identities(ally_ids, allies_mask, n_agents)
 
         h_a = self.agent_graph(self_obs if self.self_position else self_obs[:, 2:], opponents, opponents_mask)
         predictions = None
@@ -280,7 +311,7 @@ class RGRExtractor(BaseFeaturesExtractor):
         if tracing():  # ONNX reads a zero in a reshape as "keep this axis": a lone agent's table goes padded
             heard = F.pad(heard_mask, (0, 1)).reshape(n_teams, n_agents, n_agents)[..., :n_allies]
         else:
-            heard = heard_mask.reshape(n_teams, n_agents, n_allies)
+            heard = heard_mask.reshape(n_teams, n_agents, n_agents - 1)
         neighbours = neighbour_matrix(
             heard,
             self_obs[:, :2].reshape(n_teams, n_agents, 2),

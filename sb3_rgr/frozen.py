@@ -65,6 +65,9 @@ class FrozenPolicy:
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Moves ``(B,)`` for a batch of observations ``(B, ...)`` of whole teams (rows team-contiguous)."""
+        if layout.ALLIES_ID in obs:
+            raise ValueError("a frozen side plays observations of every entity; these hold the nearest ones only "
+                             f"({layout.ID_KEYS}), whose team size their arrays do not show")
         n_agents = obs[layout.ALLIES].shape[1] + 1
         space = layout.make_space(n_agents, obs[layout.OPPONENTS].shape[1], self_dim=obs[layout.SELF].shape[1],
                                   entity_dim=obs[layout.OPPONENTS].shape[2])

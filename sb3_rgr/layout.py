@@ -14,6 +14,16 @@ Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
                                      one step and (with overwhelming probability) different otherwise,
                                      so a policy can prove that a minibatch row group is one team.
 
+Two optional keys say who each teammate and opponent row is; a space has both or neither (:func:`make_space` adds
+them when given ``ally_rows`` and ``opponent_rows``). An environment that observes only each agent's nearest
+entities sends them, so that its tables can be shorter than the team and hold different entities from step to step:
+
+``allies_id``       ``(K_a,)``       the teammate's index in the team (``0 .. N - 1``) of each ``allies`` row, -1 for
+                                     an absent row; the space's upper bound is ``N - 1``
+``opponents_id``    ``(K_o,)``       the opponent's index (``0 .. M - 1``) of each ``opponents`` row, -1 for an absent
+                                     row, the same opponent from ``t`` to ``t + 1`` whatever row it is in; the space's
+                                     upper bound is ``M - 1``
+
 Two optional keys hold the static entities of the world (obstacles, a base, ...), the landmarks; a space has
 both or neither (:func:`make_space` adds them when ``n_landmarks > 0``):
 
@@ -38,8 +48,10 @@ what a policy needs to find "the nearest one" without learning a square root; :f
 them from the position and velocity columns, for the tasks of this project and for adapters alike.
 Only the first four columns are required by the policies (``F_e >= 4``; any extra column is a feature).
 
-The team size ``N`` is ``allies.shape[0] + 1``, the number of opponents ``M`` is ``opponents.shape[0]`` and that
-of landmarks ``L`` is ``landmarks.shape[0]``; the weights of a policy never depend on any of them.
+The team size ``N`` is ``allies.shape[0] + 1`` and the number of opponents ``M`` is ``opponents.shape[0]``, unless the
+space has the identity keys: then the tables hold ``K_a <= N - 1`` and ``K_o <= M`` rows (:func:`table_rows`) and
+``N`` and ``M`` are the identities' upper bounds plus one (:func:`check_space`). The number of landmarks ``L`` is
+``landmarks.shape[0]``; the weights of a policy never depend on any of them.
 """
 
 from __future__ import annotations
@@ -58,6 +70,10 @@ LANDMARKS = "landmarks"
 LANDMARKS_MASK = "landmarks_mask"
 LANDMARK_KEYS = (LANDMARKS, LANDMARKS_MASK)
 """The optional keys of the static entities."""
+ALLIES_ID = "allies_id"
+OPPONENTS_ID = "opponents_id"
+ID_KEYS = (ALLIES_ID, OPPONENTS_ID)
+"""The optional keys of the entities' identities (an observation of the nearest entities only)."""
 
 POS = slice(0, 2)
 VEL = slice(2, 4)
@@ -72,28 +88,44 @@ TEAM_KEY_RANGE = 2**24
 
 
 def make_space(
-    n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = ENTITY_DIM, n_landmarks: int = 0
+    n_agents: int, n_opponents: int, self_dim: int = 4, entity_dim: int = ENTITY_DIM, n_landmarks: int = 0,
+    ally_rows: int | None = None, opponent_rows: int | None = None,
 ) -> spaces.Dict:
     """Build the observation space of one agent.
 
     :param n_agents: team size ``N`` (>= 1)
-    :param n_opponents: number of opponent slots ``M`` (>= 1)
+    :param n_opponents: number of opponents ``M`` (>= 1)
     :param self_dim: features of the agent's own state (>= 2, position first)
     :param entity_dim: features of a teammate, opponent or landmark row (>= 2, relative position first; the tasks
         of this project use :data:`ENTITY_DIM` plus their extras)
     :param n_landmarks: landmark slots ``L``; with 0 the space has no landmark keys
+    :param ally_rows: rows ``K_a`` of the teammates table, with the identity keys (``None`` with ``opponent_rows``:
+        every teammate has its row, no identity keys); at most ``N - 1``, at least 1 when ``N > 1``
+    :param opponent_rows: rows ``K_o`` of the opponents table with the identity keys, ``1 .. M``
     """
     if n_landmarks < 0:
         raise ValueError(f"n_landmarks must be >= 0, got {n_landmarks}")
+    if (ally_rows is None) != (opponent_rows is None):
+        raise ValueError(f"give both ally_rows and opponent_rows or neither, got {ally_rows} and {opponent_rows}")
+    identities = ally_rows is not None
+    if identities and not (min(1, n_agents - 1) <= ally_rows <= n_agents - 1 and 1 <= opponent_rows <= n_opponents):
+        raise ValueError(f"need 1 <= ally_rows <= N - 1 = {n_agents - 1} (0 for N = 1) and 1 <= opponent_rows <= M = "
+                         f"{n_opponents}, got {ally_rows} and {opponent_rows}")
+    k_a = ally_rows if identities else n_agents - 1
+    k_o = opponent_rows if identities else n_opponents
     inf = np.float32(np.inf)
     tables = {
         SELF: spaces.Box(-inf, inf, (self_dim,), np.float32),
-        ALLIES: spaces.Box(-inf, inf, (n_agents - 1, entity_dim), np.float32),
-        ALLIES_MASK: spaces.Box(0.0, 1.0, (n_agents - 1,), np.float32),
-        OPPONENTS: spaces.Box(-inf, inf, (n_opponents, entity_dim), np.float32),
-        OPPONENTS_MASK: spaces.Box(0.0, 1.0, (n_opponents,), np.float32),
+        ALLIES: spaces.Box(-inf, inf, (k_a, entity_dim), np.float32),
+        ALLIES_MASK: spaces.Box(0.0, 1.0, (k_a,), np.float32),
+        OPPONENTS: spaces.Box(-inf, inf, (k_o, entity_dim), np.float32),
+        OPPONENTS_MASK: spaces.Box(0.0, 1.0, (k_o,), np.float32),
         TEAM: spaces.Box(0.0, inf, (2,), np.float32),
     }
+    if identities:
+        # The upper bound declares the team size (and the number of opponents), which the tables no longer show.
+        tables[ALLIES_ID] = spaces.Box(-1.0, float(max(n_agents - 1, 0)), (k_a,), np.float32)
+        tables[OPPONENTS_ID] = spaces.Box(-1.0, float(n_opponents - 1), (k_o,), np.float32)
     if n_landmarks > 0:
         tables[LANDMARKS] = spaces.Box(-inf, inf, (n_landmarks, entity_dim), np.float32)
         tables[LANDMARKS_MASK] = spaces.Box(0.0, 1.0, (n_landmarks,), np.float32)
@@ -101,7 +133,7 @@ def make_space(
 
 
 def check_space(space: spaces.Space) -> tuple[int, int]:
-    """Validate that ``space`` follows the layout; return ``(team size N, opponent slots M)``."""
+    """Validate that ``space`` follows the layout; return ``(team size N, number of opponents M)``."""
     if not isinstance(space, spaces.Dict):
         raise ValueError(f"expected a Dict observation space with keys {KEYS}, got {space!r}")
     missing = [k for k in KEYS if k not in space.spaces]
@@ -120,7 +152,35 @@ def check_space(space: spaces.Space) -> tuple[int, int]:
         if len(rows) != 2 or rows[1] != opponents[1] or mask != rows[:1]:
             raise ValueError(f"landmarks {rows} must be an (L, F_e) table with the opponents' F_e={opponents[1]} and "
                              f"landmarks_mask {mask} its (L,) mask")
-    return allies[0] + 1, opponents[0]
+    ids = [k for k in ID_KEYS if k in space.spaces]
+    if ids and len(ids) != len(ID_KEYS):
+        raise ValueError(f"a space with identities needs both of {ID_KEYS}, it has only {ids}")
+    if not ids:
+        return allies[0] + 1, opponents[0]
+    sizes = []
+    for key, table in ((ALLIES_ID, allies), (OPPONENTS_ID, opponents)):
+        box = space[key]
+        if box.shape != table[:1]:
+            raise ValueError(f"{key} {box.shape} must hold one identity per row of its table {table}")
+        sizes.append(int(box.high.max()) + 1 if box.shape[0] else 1)
+    n_agents, n_opponents = sizes
+    if allies[0] > n_agents - 1 or opponents[0] > n_opponents:
+        raise ValueError(f"tables of {allies[0]} teammates and {opponents[0]} opponents are longer than the team "
+                         f"(N={n_agents}) and the opponents (M={n_opponents}) their identities declare")
+    return n_agents, n_opponents
+
+
+def table_rows(space: spaces.Space) -> tuple[int, int]:
+    """Rows of the teammates and opponents tables of a space of the layout: ``(N - 1, M)``, or ``(K_a, K_o)`` with
+    the identity keys."""
+    check_space(space)
+    return space[ALLIES].shape[0], space[OPPONENTS].shape[0]
+
+
+def has_identities(space: spaces.Space) -> bool:
+    """Whether a space of the layout has the identity keys (its tables hold the nearest entities only)."""
+    check_space(space)
+    return ALLIES_ID in space.spaces
 
 
 def landmark_count(space: spaces.Space) -> int:
@@ -205,16 +265,22 @@ def team_size(space: spaces.Space) -> int:
 def prediction_targets(obs: dict, next_obs: dict) -> tuple:
     """Targets of the opponent state prediction.
 
-    The target of opponent ``j`` for agent ``i`` is its position at ``t + 1`` expressed in agent ``i``'s
-    frame at ``t``: ``next.opponents[j, :2] + next.self[:2] - self[:2]``. It exists only when ``j`` is
-    alive at both ``t`` and ``t + 1``. Works on numpy arrays and torch tensors alike.
+    The target of the opponent in row ``j`` for agent ``i`` is its position at ``t + 1`` expressed in agent ``i``'s
+    frame at ``t``: ``next.opponents[k, :2] + next.self[:2] - self[:2]``, where row ``k`` at ``t + 1`` holds the same
+    opponent (``k = j`` without identity keys; the row with the same ``opponents_id`` with them). It exists only
+    when that opponent is observed at both ``t`` and ``t + 1``. Works on numpy arrays and torch tensors alike.
 
-    :param obs: observations at ``t``, ``self`` of shape ``(B, F_s)``, ``opponents`` ``(B, M, F_e)``
+    :param obs: observations at ``t``, ``self`` of shape ``(B, F_s)``, ``opponents`` ``(B, K, F_e)``
     :param next_obs: observations at ``t + 1`` of the same rows (terminal observations where done)
-    :return: ``(targets (B, M, 2), mask (B, M))``
+    :return: ``(targets (B, K, 2), mask (B, K))``, in the rows of ``obs``
     """
     shift = next_obs[SELF][:, None, :2] - obs[SELF][:, None, :2]
-    targets = next_obs[OPPONENTS][..., :2] + shift
-    mask = obs[OPPONENTS_MASK] * next_obs[OPPONENTS_MASK]
+    positions, seen = next_obs[OPPONENTS][..., :2], next_obs[OPPONENTS_MASK]
+    if OPPONENTS_ID in obs:
+        # same[b, j, k]: row k at t + 1 holds row j's opponent at t; each opponent has at most one row.
+        same = (obs[OPPONENTS_ID][:, :, None] == next_obs[OPPONENTS_ID][:, None, :]) * seen[:, None, :]
+        positions, seen = same @ positions, same.sum(-1)
+    targets = positions + shift
+    mask = obs[OPPONENTS_MASK] * seen
     return targets, mask
 

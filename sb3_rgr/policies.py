@@ -282,10 +282,10 @@ class RGRPolicy(TeamPolicy):
         self.critic_slots: dict[str, int] = {}
         if critic_features == "mlp":
             # Fixed here and saved, like the MLP baseline's, so a model moved to another team size keeps them.
-            n_agents, n_opponents = layout.check_space(observation_space)
+            ally_rows, n_opponents = layout.table_rows(observation_space)
             n_landmarks = layout.landmark_count(observation_space) if self.extractor_sizes["landmarks"] else 0
             self.critic_slots = dict(
-                critic_ally_slots=n_agents - 1 if critic_ally_slots is None else critic_ally_slots,
+                critic_ally_slots=ally_rows if critic_ally_slots is None else critic_ally_slots,
                 critic_opponent_slots=n_opponents if critic_opponent_slots is None else critic_opponent_slots,
                 critic_landmark_slots=n_landmarks if critic_landmark_slots is None else critic_landmark_slots,
             )
@@ -386,11 +386,11 @@ class EntityMLPPolicy(TeamPolicy):
         self_position: bool = True,
         **kwargs: Any,
     ):
-        n_agents, n_opponents = layout.check_space(observation_space)
+        ally_rows, n_opponents = layout.table_rows(observation_space)
         self.self_position = self_position
         # The slot counts are fixed here and saved, so a model loaded for another team size keeps its input width.
         self.slots = dict(
-            ally_slots=n_agents - 1 if ally_slots is None else ally_slots,
+            ally_slots=ally_rows if ally_slots is None else ally_slots,
             opponent_slots=n_opponents if opponent_slots is None else opponent_slots,
             landmark_slots=layout.landmark_count(observation_space) if landmark_slots is None else landmark_slots,
         )

@@ -114,6 +114,10 @@ class Settings:
         that what it sees does not depend on the arena's size (:func:`env_options`)
     :param sensing_range: entities farther than this are out of an agent's observation and communication
         (``None``: every entity is seen)
+    :param observe: ``"all"``: the env sends every teammate and opponent; ``"nearest"``: only the ``nearest_allies``
+        teammates and ``nearest_opponents`` opponents the policy keeps, with their identities, so that an
+        observation costs ``O(k)`` rather than ``O(N + M)`` per agent (:func:`env_options`); the policy computes
+        the same with either
     """
 
     n_envs: int = 64
@@ -145,6 +149,7 @@ class Settings:
     max_cycles: int = 50
     frame: Literal["world", "local"] = "world"
     sensing_range: float | None = None
+    observe: Literal["all", "nearest"] = "all"
 
     def __post_init__(self) -> None:
         _check_choice("lr_schedule", self.lr_schedule, ("constant", "linear"))
@@ -153,6 +158,11 @@ class Settings:
         _check_choice("frame", self.frame, FRAMES)
         if self.sensing_range is not None and not self.sensing_range > 0:
             raise ValueError(f"sensing_range must be > 0 or None, got {self.sensing_range}")
+        _check_choice("observe", self.observe, ("all", "nearest"))
+        if self.observe == "nearest" and (self.nearest_allies == 0 or (
+                self.nearest_allies is None and self.nearest_opponents is None)):
+            raise ValueError("observe='nearest' sends the entities the locality keeps: it needs nearest_allies >= 1 or "
+                             f"nearest_opponents set, got {self.nearest_allies} and {self.nearest_opponents}")
         if not 0.0 <= self.lr_decay_from < 1.0:
             raise ValueError(f"lr_decay_from must be in [0, 1), got {self.lr_decay_from}")
 
@@ -296,12 +306,16 @@ def policy_kwargs(method: str, n_agents: int, n_opponents: int, settings: Settin
 
 def env_options(settings: Settings) -> dict[str, Any]:
     """The task options that ``settings``' observation needs (``envs.make_vec_env(..., **env_options(s))``): the
-    sensing range and, in the ``"local"`` frame, the wall distances; empty for the default observation."""
+    sensing range, in the ``"local"`` frame the wall distances and with ``observe="nearest"`` the table lengths;
+    empty for the default observation."""
     options: dict[str, Any] = {}
     if settings.sensing_range is not None:
         options["sensing_range"] = settings.sensing_range
     if settings.frame == "local":
         options["wall_view"] = WALL_VIEW
+    if settings.observe == "nearest":
+        options["observed_allies"] = settings.nearest_allies
+        options["observed_opponents"] = settings.nearest_opponents
     return options
 
 

@@ -64,14 +64,15 @@ class TeamDictRolloutBuffer(DictRolloutBuffer):
         gamma: float = 0.99,
         n_envs: int = 1,
     ):
-        self.n_agents, self.n_opponents = layout.check_space(observation_space)
+        self.n_agents = layout.team_size(observation_space)
+        self.opponent_rows = layout.table_rows(observation_space)[1]  # a prediction target per opponents-table row
         if n_envs % self.n_agents != 0:
             raise ValueError(f"{n_envs} VecEnv rows are not whole teams of N={self.n_agents} agents")
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
     def reset(self) -> None:
-        self.pred_targets = np.zeros((self.buffer_size, self.n_envs, self.n_opponents, 2), dtype=np.float32)
-        self.pred_mask = np.zeros((self.buffer_size, self.n_envs, self.n_opponents), dtype=np.float32)
+        self.pred_targets = np.zeros((self.buffer_size, self.n_envs, self.opponent_rows, 2), dtype=np.float32)
+        self.pred_mask = np.zeros((self.buffer_size, self.n_envs, self.opponent_rows), dtype=np.float32)
         self.active = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
         self.all_active = True
         super().reset()
