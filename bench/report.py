@@ -7,12 +7,16 @@ measured in the same run. ``make bench`` is this script with no arguments.
     python bench/report.py                                  # every benchmark, written to docs/benchmarks.md
     python bench/report.py --quick                          # a smoke run of each, the page printed, not written
     python bench/report.py --only env_throughput --out /tmp/env.md
+    python bench/report.py --only swarm_cost                # that section of docs/benchmarks.md rerun, the rest kept
+
+With ``--only``, a page that exists at ``--out`` keeps its other sections (the machine must be the page's).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -96,6 +100,23 @@ def page(machine: str, sections: list[str], minutes: float) -> str:
     ]).rstrip() + "\n"
 
 
+def merged(existing: str, sections: list[str], machine: str) -> str:
+    """``existing`` (a page of :func:`page`) with its sections of the same titles as ``sections`` replaced (new titles
+    appended), or ``ValueError`` when the page was measured on another machine."""
+    if f"**Machine:** {machine}." not in existing:
+        raise ValueError(f"the page was measured on another machine than this one ({machine}): rerun every benchmark")
+    parts = re.split(r"(?m)^(?=## )", existing.rstrip() + "\n")
+    head, old = parts[0], parts[1:]
+    titles = [text.splitlines()[0] for text in old]
+    for text in sections:
+        title = text.splitlines()[0]
+        if title in titles:
+            old[titles.index(title)] = text.rstrip() + "\n\n"
+        else:
+            old.append(text.rstrip() + "\n\n")
+    return (head + "".join(old)).rstrip() + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke run of every benchmark; prints the page")
@@ -116,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
             subprocess.run(cmd, cwd=ROOT, env=env, check=True)
             sections.append(path.read_text())
     text = page(describe(), sections, (time.monotonic() - start) / 60)
+    if out is not None and set(args.only) != set(BENCHMARKS) and Path(out).is_file():
+        text = merged(Path(out).read_text(), sections, describe())
     if out is None:
         print(text)
     else:

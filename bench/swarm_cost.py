@@ -6,10 +6,11 @@ alternating window by window so that load from other processes falls on all of t
 with random moves (predator-prey, ``density=1``: the arena grows with the teams); the policy acts on the same
 observations (deterministic ``predict``, and the ONNX graph of the same weights).
 
-With ``--observe nearest`` the env sends each agent only the teammates and opponents the policy's locality keeps
-(``observed_allies`` / ``observed_opponents`` of the model's ``nearest_allies`` / ``nearest_opponents``), with their
-identities; the ONNX graph, which takes every entity's row, is left out. The last column gives the observation's
-size: floats per agent row and the observations of a 64-game, 64-step rollout.
+Two views: every entity (``all``), and the nearest ones only (``nearest``: the env sends each agent the teammates and
+opponents the policy's locality keeps, ``observed_allies`` / ``observed_opponents`` of the model's
+``nearest_allies`` / ``nearest_opponents``, with their identities); the ONNX graph, which takes whole tables, plays
+the full view. A second table gives the observation's size: floats per agent row and the observations of a 64-game,
+64-step rollout.
 
     python bench/swarm_cost.py                  # the shipped 5v2 CPF-RGR policy, 5v2 / 20v8 / 50v20 / 100v40
     python bench/swarm_cost.py --observe nearest
@@ -36,6 +37,7 @@ from bench.report import add_markdown_option, section, write_section  # noqa: E4
 
 SIZES = ((5, 2), (20, 8), (50, 20), (100, 40))
 MODEL = ROOT / "models" / "predator-prey_cpf-rgr_5v2.zip"
+VIEWS = ("all", "nearest")
 
 
 def _median_window(fn, seconds: float) -> float:
@@ -56,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--windows", type=int, default=5, help="timing windows per size and part")
     parser.add_argument("--seconds", type=float, default=0.5, help="length of a window")
     parser.add_argument("--quick", action="store_true", help="two short windows")
-    parser.add_argument("--observe", choices=("all", "nearest"), default="all",
-                        help="nearest: the env sends only the entities the model's locality keeps")
+    parser.add_argument("--observe", nargs="+", choices=VIEWS, default=list(VIEWS),
+                        help="all: every entity; nearest: only the entities the model's locality keeps")
     add_markdown_option(parser)
     args = parser.parse_args(argv)
     if args.quick:
@@ -69,25 +71,23 @@ def main(argv: list[str] | None = None) -> int:
     from sb3_rgr import RGRPPO
     from sb3_rgr.export import export_onnx
     from sb3_rgr.onnx_player import OnnxPolicy
+    from sb3_rgr.transfer import saved_policy_kwargs
 
-    options = {}
-    if args.observe == "nearest":
-        from sb3_rgr.transfer import saved_policy_kwargs
-
-        kwargs = saved_policy_kwargs(args.model)
-        options = dict(observed_allies=kwargs.get("nearest_allies"), observed_opponents=kwargs.get("nearest_opponents"))
-    else:
-        graph = export_onnx(RGRPPO.load(args.model, device="cpu"), Path(tempfile.mkdtemp()) / "policy.onnx")
-        onnx_policy = OnnxPolicy(graph)
+    kwargs = saved_policy_kwargs(args.model)
+    view_options = {"all": {}, "nearest": dict(observed_allies=kwargs.get("nearest_allies"),
+                                               observed_opponents=kwargs.get("nearest_opponents"))}
+    onnx_policy = OnnxPolicy(export_onnx(RGRPPO.load(args.model, device="cpu"),
+                                         Path(tempfile.mkdtemp()) / "policy.onnx"))
     rng = np.random.default_rng(0)
-    parts: dict[tuple[int, int], dict[str, object]] = {}
-    for n, m in SIZES:
-        venv = envs.make_vec_env("predator-prey", args.n_envs, n_agents=n, n_opponents=m, seed=0, density=1.0,
-                                 monitor=False, **options)
-        model = RGRPPO.load_for_env(args.model, venv, n_steps=1, batch_size=venv.num_envs, device="cpu")
-        obs = venv.reset()
-        moves = rng.integers(5, size=(8, venv.num_envs))
-        parts[(n, m)] = dict(venv=venv, model=model, obs=obs, moves=moves, step=0)
+    parts: dict[tuple[str, tuple[int, int]], dict[str, object]] = {}
+    for view in args.observe:
+        for n, m in SIZES:
+            venv = envs.make_vec_env("predator-prey", args.n_envs, n_agents=n, n_opponents=m, seed=0, density=1.0,
+                                     monitor=False, **view_options[view])
+            model = RGRPPO.load_for_env(args.model, venv, n_steps=1, batch_size=venv.num_envs, device="cpu")
+            obs = venv.reset()
+            moves = rng.integers(5, size=(8, venv.num_envs))
+            parts[(view, (n, m))] = dict(venv=venv, model=model, obs=obs, moves=moves, step=0)
 
     def env_step(p):
         p["venv"].step(p["moves"][p["step"] % 8])
@@ -96,37 +96,37 @@ def main(argv: list[str] | None = None) -> int:
     timers = {
         "env step": env_step,
         "policy forward (torch)": lambda p: p["model"].predict(p["obs"], deterministic=True),
+        "ONNX graph (onnxruntime)": lambda p: onnx_policy(p["obs"]),
     }
-    if args.observe == "all":
-        timers["ONNX graph (onnxruntime)"] = lambda p: onnx_policy(p["obs"])
-    seconds: dict[tuple[str, tuple[int, int]], list[float]] = {}
+    # The graph takes whole tables: it plays the full view only.
+    timed = [(name, key) for name in timers for key in parts if key[0] == "all" or not name.startswith("ONNX")]
+    seconds: dict[tuple[str, tuple[str, tuple[int, int]]], list[float]] = {}
     for _ in range(args.windows):
-        for name, fn in timers.items():
-            for size, p in parts.items():
-                seconds.setdefault((name, size), []).append(_median_window(lambda f=fn, q=p: f(q), args.seconds))
+        for name, key in timed:
+            fn, p = timers[name], parts[key]
+            seconds.setdefault((name, key), []).append(_median_window(lambda f=fn, q=p: f(q), args.seconds))
     rows = []
-    for name in timers:
-        base = statistics.median(seconds[(name, SIZES[0])]) / (args.n_envs * SIZES[0][0])
-        for n, m in SIZES:
-            per_agent = statistics.median(seconds[(name, (n, m))]) / (args.n_envs * n)
-            rows.append(f"| {name} | {n}v{m} | {1e6 * per_agent:.2f} | {per_agent / base:.2f} | |")
-    for n, m in SIZES:
-        floats = sum(v[0].size for v in parts[(n, m)]["obs"].values())
-        rows.append(f"| observation | {n}v{m} | | | {floats} floats per agent row; "
-                    f"{4 * floats * 64 * 64 * n / 2**30:.3f} GiB per 64 x 64 rollout |")
-    table = "\n".join(["| part | size | us per agent-step | x 5v2 | size |", "|---|---|---|---|---|", *rows])
-    view = "every entity" if args.observe == "all" else f"the nearest ({options['observed_allies']} teammates, " \
-        f"{options['observed_opponents']} opponents)"
-    print(f"machine: {describe()}\n{args.n_envs} games, predator-prey at density 1, observing {view}\n\n{table}")
+    for name, (view, (n, m)) in timed:
+        base = statistics.median(seconds[(name, (view, SIZES[0]))]) / (args.n_envs * SIZES[0][0])
+        per_agent = statistics.median(seconds[(name, (view, (n, m)))]) / (args.n_envs * n)
+        rows.append(f"| {name} | {view} | {n}v{m} | {1e6 * per_agent:.2f} | {per_agent / base:.2f} |")
+    table = "\n".join(["| part | view | size | us per agent-step | x 5v2 |", "|---|---|---|---|---|", *rows])
+    sizes = ["| view | size | floats per agent row | GiB per 64 x 64 rollout |", "|---|---|---|---|"]
+    for (view, (n, m)), p in parts.items():
+        floats = sum(v[0].size for v in p["obs"].values())
+        sizes.append(f"| {view} | {n}v{m} | {floats} | {4 * floats * 64 * 64 * n / 2**30:.3f} |")
+    nearest = view_options["nearest"]
+    views = (f"all: every agent observes every teammate and opponent; nearest: only its {nearest['observed_allies']} "
+             f"nearest teammates and {nearest['observed_opponents']} nearest opponents, the model's locality, with "
+             "their identities (`--observe nearest`)")
+    body = f"{table}\n\nThe observations (every key, float32):\n\n" + "\n".join(sizes)
+    print(f"machine: {describe()}\n{args.n_envs} games, predator-prey at density 1; {views}\n\n{body}")
     write_section(args.markdown, section(
         "Cost per agent-step as the teams grow", __file__, argv if argv is not None else sys.argv[1:],
         f"Microseconds per agent-step of the env step (random moves), the policy's forward (deterministic predict, "
         f"`{Path(args.model).name}`) and its ONNX graph, {args.n_envs} games of predator-prey at 5v2's density "
-        "(`density=1`), one thread, each beside 5v2 measured in the same run (median of "
-        f"{args.windows} alternating windows). "
-        + ("Every agent observes every teammate and opponent, so the cost per agent grows with the team."
-           if args.observe == "all" else f"Every agent observes {view} with their identities "
-           "(`--observe nearest`)."), table))
+        "(`density=1`), one thread, each beside 5v2 of the same view measured in the same run (median of "
+        f"{args.windows} alternating windows). Views: {views}.", body))
     return 0
 
 

@@ -168,6 +168,12 @@ def load_for_eval(path: Path, env, device: str):
         raise CLIError(f"cannot load {path}: {exc}") from None
 
 
+def graph_env_options(options: dict) -> dict:
+    """The task options of the games an ONNX graph plays: the run's, but every entity observed (the graph takes whole
+    tables, and a locality inside it keeps the nearest entities as the env's ``observed_*`` options would)."""
+    return {k: v for k, v in options.items() if k not in ("observed_allies", "observed_opponents")}
+
+
 def export_onnx(ref, path: str | Path) -> Path:
     """Write the policy of ``ref`` (a :class:`~rgr_cli.runs.PolicyRef`) as an ONNX graph that plays any team size
     (:func:`sb3_rgr.export.export_onnx`), with what a player needs to know in its metadata: the task, the side, the
@@ -183,5 +189,5 @@ def export_onnx(ref, path: str | Path) -> Path:
         raise CLIError(f"cannot load {ref.model_path}: {exc}") from None
     metadata = {"task": ref.task, "side": ref.side or recipes.SIDES[ref.task][0],
                 "plays_team": str(ref.plays_team).lower(), "method": ref.method, "trained_on": str(ref.trained_on),
-                "max_cycles": str(ref.max_cycles), "env_options": json.dumps(ref.env_options)}
+                "max_cycles": str(ref.max_cycles), "env_options": json.dumps(graph_env_options(ref.env_options))}
     return export(model, path, metadata)

@@ -37,6 +37,9 @@ class OnnxPolicy:
         """What the exporter stored: ``task``, ``side``, ``method``, ``trained_on``, ``env_options`` (JSON)."""
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if layout.ALLIES_ID in obs:
+            raise ValueError("the graph reads the team size from whole tables; these observations hold the nearest "
+                             "entities only (observe every entity: no observed_allies / observed_opponents)")
         rows = len(obs[layout.SELF])
         feed = {}
         for key in self.keys:

@@ -28,6 +28,19 @@ def test_the_page_names_the_machine_once_then_every_section_in_order():
     assert "`python bench/b1.py --quick`\n\nWhat 1 measures.\n\n| a |" in text
 
 
+def test_a_partial_run_replaces_its_sections_and_keeps_the_others():
+    sections = [report.section(f"Bench {i}", f"bench/b{i}.py", [], f"What {i} measures.", f"| old {i} |")
+                for i in range(3)]
+    page = report.page("Some CPU", sections, 12.0)
+    rerun = report.section("Bench 1", "bench/b1.py", ["--fast"], "What 1 measures.", "| new 1 |")
+    text = report.merged(page, [rerun], "Some CPU")
+    assert "| old 0 |" in text and "| new 1 |" in text and "| old 1 |" not in text and "| old 2 |" in text
+    assert text.index("## Bench 0") < text.index("## Bench 1") < text.index("## Bench 2")
+    assert text.count("## Bench 1") == 1 and text.startswith(page[: page.index("## Bench 0")])
+    with pytest.raises(ValueError, match="another machine"):
+        report.merged(page, [rerun], "Another CPU")
+
+
 def test_every_benchmark_has_a_script_and_a_smoke_run():
     assert set(report.QUICK) == set(report.BENCHMARKS)
     for name in report.BENCHMARKS:

@@ -214,3 +214,14 @@ def test_the_pettingzoo_env_observes_the_nearest_too():
     obs, _ = env.reset(seed=0)
     assert obs["predator_0"][layout.ALLIES].shape == (2, layout.ENTITY_DIM)
     assert obs["predator_0"][layout.OPPONENTS_ID].shape == (2,)
+
+
+def test_an_onnx_graph_plays_whole_tables():
+    from rgr_cli.model import graph_env_options
+    from sb3_rgr.onnx_player import OnnxPolicy
+
+    options = dict(observed_allies=4, observed_opponents=2, sensing_range=2.0, wall_view=2.0)
+    assert graph_env_options(options) == dict(sensing_range=2.0, wall_view=2.0)
+    _, near = pair("predator-prey")
+    with pytest.raises(ValueError, match="whole tables"):
+        OnnxPolicy.__new__(OnnxPolicy)(near.reset())
