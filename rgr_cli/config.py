@@ -555,10 +555,10 @@ def validate_train(args: TrainArgs) -> None:
                      f"--self-play trains both sides on one scenario: drop --{name.replace('_', '-')}")
         _require(args.total_timesteps is not None, "--self-play needs --total-timesteps (each side's budget)")
     stages = stages_of(args)
-    for name in ("n_envs", "n_steps", "n_minibatches", "n_epochs", "hidden_dim", "n_heads", "max_cycles",
+    for name in ("n_envs", "n_steps", "n_minibatches", "n_epochs", "hidden_dim", "n_heads", "n_hops", "max_cycles",
                  "checkpoint_every", "keep_checkpoints", "eval_envs"):
         _require(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("n_hops", "gif_every", "eval_episodes", "torch_threads", "seed"):
+    for name in ("gif_every", "eval_episodes", "torch_threads", "seed"):
         _require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     _require(args.workers is None or args.workers >= 1, f"--workers must be >= 1, got {args.workers}")
     if worker_count(args) > 1:
@@ -634,6 +634,10 @@ def validate_train(args: TrainArgs) -> None:
              f"--nearest-allies must be >= 0 or None, got {args.nearest_allies}")
     _require(args.nearest_opponents is None or args.nearest_opponents >= 1,
              f"--nearest-opponents must be >= 1 or None, got {args.nearest_opponents}")
+    if args.observe == "nearest":
+        _require(args.nearest_allies != 0 and (args.nearest_allies, args.nearest_opponents) != (None, None),
+                 "--observe nearest sends the entities the locality keeps: it needs --nearest-allies >= 1 (or None) "
+                 f"and a limit on either, got {args.nearest_allies} and {args.nearest_opponents}")
     if args.comm_range is not None:
         _finite("comm-range", args.comm_range)
         _require(args.comm_range > 0, f"--comm-range must be > 0, got {args.comm_range}")

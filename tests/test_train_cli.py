@@ -96,6 +96,9 @@ def test_the_option_groups_flatten_into_train_args():
     (["--critic", "gnn"], "invalid choice 'gnn' for argument '--critic'"),
     (["--nearest-opponents", "0"], "--nearest-opponents must be >= 1 or None, got 0"),
     (["--nearest-allies", "-1"], "--nearest-allies must be >= 0 or None, got -1"),
+    (["--n-hops", "0"], "--n-hops must be >= 1, got 0"),
+    (["--observe", "nearest", "--nearest-allies", "0"], "--observe nearest sends the entities the locality keeps"),
+    (["--observe", "nearest", "--nearest-allies", "None", "--nearest-opponents", "None"], "a limit on either"),
 ])
 def test_bad_values_exit_with_one_line(run_main, args, reason):
     import train as script
