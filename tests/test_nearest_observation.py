@@ -225,3 +225,29 @@ def test_an_onnx_graph_plays_whole_tables():
     _, near = pair("predator-prey")
     with pytest.raises(ValueError, match="whole tables"):
         OnnxPolicy.__new__(OnnxPolicy)(near.reset())
+
+
+@pytest.mark.slow
+def test_train_and_evaluate_a_run_that_observes_the_nearest(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    import evaluate
+    import train
+
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    run = tmp_path / "run"
+    assert train.main(["--observe", "nearest", "--agents", "8", "--opponents", "3", "--total-timesteps", "2048",
+                       "--n-envs", "16", "--n-steps", "64", "--workers", "1", "--eval-episodes", "2",
+                       "--run-dir", str(run), "--no-progress", "--torch-threads", "1"]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["args"]["observe"] == "nearest"
+    bare = tmp_path / "policy.zip"  # a file without its run folder: its space names the tables' lengths
+    shutil.copy(run / "model.zip", bare)
+    model = RGRPPO.load(bare, device="cpu")
+    assert layout.table_rows(model.observation_space) == (4, 2)
+    out = tmp_path / "eval"
+    assert evaluate.main([str(bare), "--scenarios", "20v6", "--episodes", "2", "--torch-threads", "1",
+                          "--out-dir", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert rows[0]["scenario"] == "20v6" and rows[0]["episodes"] == 2
