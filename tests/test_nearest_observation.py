@@ -251,3 +251,13 @@ def test_train_and_evaluate_a_run_that_observes_the_nearest(tmp_path, monkeypatc
                           "--out-dir", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())
     assert rows[0]["scenario"] == "20v6" and rows[0]["episodes"] == 2
+    # Its ONNX graph plays whole tables, as the same weights do through torch.
+    from sb3_rgr.onnx_player import OnnxPolicy
+
+    graph = tmp_path / "policy.onnx"
+    assert evaluate.main([str(bare), "--episodes", "0", "--export-onnx", str(graph)]) == 0
+    full = envs.make_vec_env("predator-prey", 4, n_agents=20, n_opponents=6, seed=3)
+    obs = full.reset()
+    torch_actions, _ = RGRPPO.load_for_env(bare, full, n_steps=1, batch_size=80, device="cpu").predict(
+        obs, deterministic=True)
+    np.testing.assert_array_equal(OnnxPolicy(graph)(obs), torch_actions)
