@@ -250,6 +250,9 @@ class RGRExtractor(BaseFeaturesExtractor):
         if ally_ids is not None and self.team_size is None:
             raise ValueError(f"the observation has the identity keys {layout.ID_KEYS} but the extractor was built on "
                              "a space without them, which does not declare the team size")
+        if ally_ids is not None and ally_ids.numel() and bool((ally_ids >= self.team_size).any()):
+            raise ValueError(f"the observation names teammates beyond the team of N={self.team_size} this extractor "
+                             "was built for: build the policy for that env (RGRPPO.load_for_env)")
         # Tables of every teammate (no identities) show the team size, whichever space the extractor was built on.
         n_agents = n_allies + 1 if ally_ids is None else self.team_size
         n_slots = opponents_mask.shape[1]

@@ -154,6 +154,16 @@ def test_a_policy_computes_the_same_from_either_observation(task, method, tmp_pa
         b, *_ = near.step(actions)
 
 
+def test_a_policy_built_for_one_team_refuses_a_bigger_one():
+    small = envs.make_vec_env("predator-prey", 2, n_agents=8, n_opponents=3, observed_allies=4, observed_opponents=2)
+    big = envs.make_vec_env("predator-prey", 2, n_agents=16, n_opponents=3, observed_allies=4, observed_opponents=2)
+    model = RGRPPO("RGRPolicy", small, policy_kwargs=dict(nearest_allies=4, nearest_opponents=2), n_steps=4,
+                   batch_size=16, device="cpu")
+    # The same table shapes: only the identities tell the teams apart.
+    with pytest.raises(ValueError, match="beyond the team of N=8"):
+        model.predict(big.reset(), deterministic=True)
+
+
 def test_rgr_ppo_trains_on_the_nearest_observation():
     _, near = pair("predator-prey", n_envs=2)
     model = RGRPPO("RGRPolicy", near, policy_kwargs=dict(hidden_dim=8, nearest_allies=4, nearest_opponents=2),
