@@ -16,7 +16,8 @@ Every agent's observation is a ``gymnasium.spaces.Dict`` with these keys:
 
 Two optional keys say who each teammate and opponent row is; a space has both or neither (:func:`make_space` adds
 them when given ``ally_rows`` and ``opponent_rows``). An environment that observes only each agent's nearest
-entities sends them, so that its tables can be shorter than the team and hold different entities from step to step:
+entities sends them, so that its tables can be shorter than the team, in any row order (the environments of this
+project send the nearest first) and hold different entities from step to step:
 
 ``allies_id``       ``(K_a,)``       the teammate's index in the team (``0 .. N - 1``) of each ``allies`` row, -1 for
                                      an absent row; the space's upper bound is ``N - 1``
