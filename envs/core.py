@@ -262,13 +262,23 @@ class BatchedTask:
             :mod:`sb3_rgr.layout` (``entity_dim`` of them); with a sensing range, the teammates and opponents beyond
             it are masked out (rows zero). Every array is new: callers may keep them.
         """
-        if self.config.identities:
-            return self._observe_nearest(envs)
         f32 = np.float32
-        E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
+        E, N = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents
         own = np.empty((E * N, self.self_dim), f32)
         agents = _states(self.agent_pos[envs], self.agent_vel[envs])  # (E * N, 4)
         own[:, :4] = agents
+        self._wall_columns(own, self.agent_pos[envs])
+        team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
+        tables = self._nearest_tables(envs, agents) if self.config.identities else self._all_tables(envs, agents)
+        return {layout.SELF: own, **tables, layout.TEAM: np.repeat(team, N, axis=0)}
+
+    def _all_tables(self, envs: np.ndarray | slice, agents: np.ndarray) -> dict[str, np.ndarray]:
+        """The teammates and opponents tables of :meth:`observe` with every entity, in index order.
+
+        :param agents: ``(E * N, 4)`` float32 states of the observing agents
+        """
+        f32 = np.float32
+        E, N, M = len(agents) // self.n_agents, self.n_agents, self.n_opponents
         allies = self._entity_table(agents, self._ally_rows[: E * N * (N - 1)], agents, N - 1)
         opponents = self._entity_table(
             _states(self.opp_pos[envs], self.opp_vel[envs]), self._opp_rows[: E * N * M], agents, M
@@ -287,30 +297,27 @@ class BatchedTask:
         dead = np.flatnonzero(mask == 0)
         if dead.size:
             opponents[dead] = 0.0
-        self._wall_columns(own, self.agent_pos[envs])
-        team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
-            layout.SELF: own,
             layout.ALLIES: allies.reshape(E * N, N - 1, self.entity_dim),
             layout.ALLIES_MASK: allies_mask,
             layout.OPPONENTS: opponents.reshape(E * N, M, self.entity_dim),
             layout.OPPONENTS_MASK: mask,
-            layout.TEAM: np.repeat(team, N, axis=0),
         }
 
-    def _observe_nearest(self, envs: np.ndarray | slice) -> dict[str, np.ndarray]:
-        """:meth:`observe` with each agent's nearest teammates and alive opponents only (``config.observed_rows()``
-        of each, nearest first) and the identity keys; entities beyond the sensing range are masked as there.
+    def _nearest_tables(self, envs: np.ndarray | slice, agents: np.ndarray) -> dict[str, np.ndarray]:
+        """The tables of :meth:`observe` with each agent's nearest teammates and alive opponents only
+        (``config.observed_rows()`` of each, nearest first) and their identity keys; entities beyond the sensing
+        range are masked as in :meth:`_all_tables`.
 
         The selection works on the world distances of every pair, ``O(N (N + M))`` numbers per game (the opponents'
-        are the step's pair table), but only the selected rows are built, so the tables cost ``O(N (K_a + K_o))``."""
+        are the step's pair table), but only the selected rows are built, so the tables cost ``O(N (K_a + K_o))``.
+
+        :param agents: ``(E * N, 4)`` float32 states of the observing agents
+        """
         f32 = np.float32
-        E, N, M = self.n_envs if isinstance(envs, slice) else len(envs), self.n_agents, self.n_opponents
+        E, N, M = len(agents) // self.n_agents, self.n_agents, self.n_opponents
         k_a, k_o = self.config.observed_rows()
         agent_pos = self.agent_pos[envs]
-        own = np.empty((E * N, self.self_dim), f32)
-        agents = _states(agent_pos, self.agent_vel[envs])  # (E * N, 4)
-        own[:, :4] = agents
         game = np.arange(E)[:, None, None]
         tables, masks, ids = [], [], []
         for k, dist, count, states, world in (
@@ -330,17 +337,13 @@ class BatchedTask:
             tables.append(table.reshape(E * N, k, self.entity_dim))
             masks.append(mask)
             ids.append(np.where(mask > 0, picked.reshape(E * N, k), -1).astype(f32))
-        self._wall_columns(own, agent_pos)
-        team = np.stack([self.team_key[envs], self.t[envs].astype(f32)], axis=-1)  # (E, 2)
         return {
-            layout.SELF: own,
             layout.ALLIES: tables[0],
             layout.ALLIES_MASK: masks[0],
             layout.ALLIES_ID: ids[0],
             layout.OPPONENTS: tables[1],
             layout.OPPONENTS_MASK: masks[1],
             layout.OPPONENTS_ID: ids[1],
-            layout.TEAM: np.repeat(team, N, axis=0),
         }
 
     def observe_opponents(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:

@@ -49,9 +49,9 @@ class EntityMLPExtractor(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: spaces.Dict, ally_slots: int | None = None,
                  opponent_slots: int | None = None, landmark_slots: int | None = None, self_position: bool = True):
-        ally_rows, n_opponents = layout.table_rows(observation_space)
+        ally_rows, opponent_rows = layout.table_rows(observation_space)
         self.ally_slots = ally_rows if ally_slots is None else ally_slots
-        self.opponent_slots = n_opponents if opponent_slots is None else opponent_slots
+        self.opponent_slots = opponent_rows if opponent_slots is None else opponent_slots
         self.landmark_slots = layout.landmark_count(observation_space) if landmark_slots is None else landmark_slots
         if self.ally_slots < 0 or self.opponent_slots < 1 or self.landmark_slots < 0:
             raise ValueError(f"need ally_slots >= 0, opponent_slots >= 1 and landmark_slots >= 0, got {ally_slots}, "

@@ -282,11 +282,11 @@ class RGRPolicy(TeamPolicy):
         self.critic_slots: dict[str, int] = {}
         if critic_features == "mlp":
             # Fixed here and saved, like the MLP baseline's, so a model moved to another team size keeps them.
-            ally_rows, n_opponents = layout.table_rows(observation_space)
+            ally_rows, opponent_rows = layout.table_rows(observation_space)
             n_landmarks = layout.landmark_count(observation_space) if self.extractor_sizes["landmarks"] else 0
             self.critic_slots = dict(
                 critic_ally_slots=ally_rows if critic_ally_slots is None else critic_ally_slots,
-                critic_opponent_slots=n_opponents if critic_opponent_slots is None else critic_opponent_slots,
+                critic_opponent_slots=opponent_rows if critic_opponent_slots is None else critic_opponent_slots,
                 critic_landmark_slots=n_landmarks if critic_landmark_slots is None else critic_landmark_slots,
             )
         if net_arch is None:
@@ -386,12 +386,12 @@ class EntityMLPPolicy(TeamPolicy):
         self_position: bool = True,
         **kwargs: Any,
     ):
-        ally_rows, n_opponents = layout.table_rows(observation_space)
+        ally_rows, opponent_rows = layout.table_rows(observation_space)
         self.self_position = self_position
         # The slot counts are fixed here and saved, so a model loaded for another team size keeps its input width.
         self.slots = dict(
             ally_slots=ally_rows if ally_slots is None else ally_slots,
-            opponent_slots=n_opponents if opponent_slots is None else opponent_slots,
+            opponent_slots=opponent_rows if opponent_slots is None else opponent_slots,
             landmark_slots=layout.landmark_count(observation_space) if landmark_slots is None else landmark_slots,
         )
         kwargs.pop("features_extractor_class", None)
